@@ -1,0 +1,141 @@
+"""Controllers: the nonsingular fast terminal sliding surface, the classic and improved reaching laws,
+the paper's NFTSMC family, and a computed-torque PD baseline.
+
+Sign convention: e = q_d − q̂, ė = q̇_d − q̂̇. Every law ends in one nominal inverse-dynamics call,
+τ = RNEA0(q̂, q̂̇, q̈_cmd), which equals M0(q̂)·q̈_cmd + n0(q̂, q̂̇) without forming M0.
+Every controller compensates the observer's disturbance estimate â (zero when there is no observer).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+
+def sig(x: np.ndarray, r: float) -> np.ndarray:
+    """sig(x)^r = |x|^r·sign(x)."""
+    return np.abs(x) ** r * np.sign(x)
+
+
+def sat(x: np.ndarray) -> np.ndarray:
+    """Unit saturation: x inside [−1, 1], ±1 outside."""
+    return np.clip(x, -1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class Surface:
+    """s = e + p1·sig(e)^r1 + p2·sig(ė)^r2 + p3·ė, nonsingular for r1 > r2 > 1, r2 < 2, p3 > 0."""
+
+    p1: float
+    r1: float
+    p2: float
+    r2: float
+    p3: float
+
+    def s(self, e, ed):
+        return e + self.p1 * sig(e, self.r1) + self.p2 * sig(ed, self.r2) + self.p3 * ed
+
+    def phi(self, e):
+        """∂s/∂e = 1 + p1·r1·|e|^(r1−1) (the paper's extra sign(e) is a slip)."""
+        return 1.0 + self.p1 * self.r1 * np.abs(e) ** (self.r1 - 1.0)
+
+    def psi(self, ed):
+        """∂s/∂ė = p2·r2·|ė|^(r2−1) + p3 ≥ p3 > 0, so ψ⁻¹ is bounded."""
+        return self.p2 * self.r2 * np.abs(ed) ** (self.r2 - 1.0) + self.p3
+
+
+@dataclass(frozen=True)
+class ClassicReaching:
+    """ṡ = −ε·sign(s) − k·s; returns R(s) with ṡ = −R(s)."""
+
+    epsilon: float
+    k: float
+
+    def __call__(self, s):
+        return self.epsilon * np.sign(s) + self.k * s
+
+
+@dataclass(frozen=True)
+class ImprovedReaching:
+    """The paper's law ṡ = −ε·g(s)·sat(s/Φ) − k·s with g(s) = exp(tanh(ϵ|s|)) / (η + (1−η)·exp(−|s|)):
+    the switching gain grows smoothly from ε on the surface to ≈ e·ε/η far from it."""
+
+    epsilon: float
+    k: float
+    gain_rate: float  # ϵ
+    eta: float
+    boundary: float  # Φ
+
+    def gain(self, s):
+        a = np.abs(s)
+        return np.exp(np.tanh(self.gain_rate * a)) / (self.eta + (1.0 - self.eta) * np.exp(-a))
+
+    def __call__(self, s):
+        return self.epsilon * self.gain(s) * sat(s / self.boundary) + self.k * s
+
+
+class Controller:
+    name = "controller"
+
+    def __init__(self, model: pin.Model):
+        self.model = model
+        self.data = model.createData()
+
+    def compute(self, q_d, qd_d, qdd_d, q_hat, qd_hat, a_hat) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(τ, e, s); s is zero for controllers without a sliding surface."""
+        raise NotImplementedError
+
+    def torque(self, q_hat, qd_hat, qdd_cmd):
+        return pin.rnea(self.model, self.data, q_hat, qd_hat, qdd_cmd)
+
+
+class Nftsmc(Controller):
+    """τ = M0(q̂)[q̈_d + ψ⁻¹∘(φ∘ė + R(s)) − â] + n0(q̂, q̂̇)."""
+
+    def __init__(self, model, name: str, surface: Surface, reaching):
+        super().__init__(model)
+        self.name, self.surface, self.reaching = name, surface, reaching
+
+    def compute(self, q_d, qd_d, qdd_d, q_hat, qd_hat, a_hat):
+        e = q_d - q_hat
+        ed = qd_d - qd_hat
+        sf = self.surface
+        s = sf.s(e, ed)
+        qdd_cmd = qdd_d + (sf.phi(e) * ed + self.reaching(s)) / sf.psi(ed) - a_hat
+        return self.torque(q_hat, qd_hat, qdd_cmd), e, s
+
+
+class ComputedTorquePD(Controller):
+    """τ = M0(q̂)[q̈_d + Kp·e + Kd·ė − â] + n0(q̂, q̂̇)."""
+
+    name = "ctc-pd"
+
+    def __init__(self, model, kp: np.ndarray, kd: np.ndarray):
+        super().__init__(model)
+        self.kp, self.kd = np.asarray(kp, float), np.asarray(kd, float)
+        self._zero = np.zeros(model.nv)
+
+    def compute(self, q_d, qd_d, qdd_d, q_hat, qd_hat, a_hat):
+        e = q_d - q_hat
+        ed = qd_d - qd_hat
+        qdd_cmd = qdd_d + self.kp * e + self.kd * ed - a_hat
+        return self.torque(q_hat, qd_hat, qdd_cmd), e, self._zero
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A named strategy: which reaching law and which observer (observer.kind: auto picks this one)."""
+
+    reaching: str | None  # "classic", "improved", or None for a controller without a surface
+    observer: str
+    description: str
+
+
+PRESETS: dict[str, Preset] = {
+    "nftsmc": Preset("classic", "none", "NFTSMC, classic reaching law, measured q, finite-difference q̇"),
+    "e-nftsmc": Preset("improved", "eso", "E-NFTSMC, improved reaching law with Han's ESO"),
+    "e-e-nftsmc": Preset("improved", "ekf-eso", "E-E-NFTSMC, improved reaching law with the EKF-ESO (the paper's)"),
+    "ctc-pd": Preset(None, "none", "computed-torque PD baseline"),
+}

@@ -1,0 +1,29 @@
+"""hilctl's error tree. The CLI prints an error's message on one line and exits with its exit_code."""
+
+
+class HilctlError(Exception):
+    """Base of hilctl's errors: a message for people, no traceback."""
+
+    exit_code = 2
+
+
+class ProfileError(HilctlError):
+    """A profile or a command-line override is invalid (file, key and value named in the message)."""
+
+
+class ModelError(HilctlError):
+    """A robot model (URDF) is missing or invalid."""
+
+
+class LogError(HilctlError):
+    """A run log cannot be written or read."""
+
+
+class SafetyFault(HilctlError):
+    """Supervision or shaping stopped the run; `reason` says why."""
+
+    exit_code = 1
+
+    @property
+    def reason(self) -> str:
+        return str(self)

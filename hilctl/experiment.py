@@ -1,0 +1,213 @@
+"""Builds an experiment from a validated profile and runs it: the one library call behind `hilctl run`."""
+
+from __future__ import annotations
+
+import platform
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import yaml
+
+import hilctl
+from hilctl import controllers as ctl
+from hilctl import observers as obs
+from hilctl.clock import SimClock
+from hilctl.disturbance import Disturbance
+from hilctl.errors import ProfileError
+from hilctl.log import RunLog
+from hilctl.loop import LoopOutcome, LoopParts, run_loop
+from hilctl.model import Robot, build_robot, load_urdf, urdf_path
+from hilctl.plants.sim import SimPlant
+from hilctl.profile import LoadedProfile, Profile
+from hilctl.safety import Shaper, Supervisor
+from hilctl.stats import JointSummary, RunStats
+from hilctl.trajectory import Sine
+
+
+def per_joint(lp: LoadedProfile, key: str, n: int) -> np.ndarray:
+    """The profile's per-joint value at dotted `key` as an n-vector: a scalar applies to every joint."""
+    value = lp.profile
+    for part in key.split("."):
+        value = getattr(value, part)
+    arr = np.atleast_1d(np.asarray(value, dtype=float))
+    if arr.size == 1:
+        return np.full(n, arr.item())
+    if arr.size != n:
+        raise ProfileError(f"{lp.where(key)}: {arr.size} values, the robot has {n} joints")
+    return arr
+
+
+def load_robot(lp: LoadedProfile) -> Robot:
+    p = lp.profile
+    path = urdf_path(p.robot.urdf, lp.source.parent)
+    nominal = load_urdf(path)
+    return build_robot(
+        nominal,
+        path,
+        armature=per_joint(lp, "robot.armature", nominal.nv),
+        mass_scale=p.plant.uncertainty.mass_scale,
+        inertia_scale=p.plant.uncertainty.inertia_scale,
+    )
+
+
+def make_observer(kind: str, p: Profile, robot: Robot, dt: float) -> obs.Observer:
+    if kind == "none":
+        return obs.FiniteDifference(robot.n, dt)
+    dyn = obs.NominalDynamics(robot.nominal)
+    if kind == "eso":
+        c = p.observer.eso
+        return obs.HanESO(dyn, dt, c.omega0, c.alpha1, c.alpha2, c.delta)
+    k = p.observer.kalman
+    if kind == "ekf-eso":
+        return obs.EkfEso(dyn, dt, k.omega0, k.measurement_std)
+    return obs.KfEso(dyn, dt, k.omega0, k.measurement_std)
+
+
+def make_controller(name: str, lp: LoadedProfile, robot: Robot) -> ctl.Controller:
+    preset = ctl.PRESETS[name]
+    c = lp.profile.controller
+    if preset.reaching is None:
+        return ctl.ComputedTorquePD(
+            robot.nominal,
+            per_joint(lp, "controller.ctc.kp", robot.n),
+            per_joint(lp, "controller.ctc.kd", robot.n),
+        )
+    surface = ctl.Surface(**c.surface.model_dump())
+    r = c.reaching
+    if preset.reaching == "classic":
+        reaching = ctl.ClassicReaching(r.epsilon, r.k)
+    else:
+        reaching = ctl.ImprovedReaching(r.epsilon, r.k, r.gain_rate, r.eta, r.boundary)
+    return ctl.Nftsmc(robot.nominal, name, surface, reaching)
+
+
+def make_plant(lp: LoadedProfile, robot: Robot, dt: float) -> SimPlant:
+    p = lp.profile
+    n, pl = robot.n, p.plant
+    d = p.disturbance
+    try:
+        disturbance = Disturbance(d.kind, n, d.scale, per_joint(lp, "disturbance.values", n))
+    except ValueError as exc:
+        raise ProfileError(f"{lp.where('disturbance.kind')}: {exc}") from None
+    return SimPlant(
+        robot,
+        dt=dt,
+        substeps=pl.substeps,
+        disturbance=disturbance,
+        viscous=per_joint(lp, "plant.friction.viscous", n),
+        coulomb=per_joint(lp, "plant.friction.coulomb", n),
+        coulomb_velocity=pl.friction.coulomb_velocity,
+        noise_std=pl.noise_std,
+        quantization=pl.quantization,
+        rng=np.random.default_rng(p.seed),
+        q0=per_joint(lp, "plant.q0", n),
+        v0=per_joint(lp, "plant.v0", n),
+    )
+
+
+def make_trajectory(lp: LoadedProfile, n: int) -> Sine:
+    return Sine(*(per_joint(lp, f"trajectory.{key}", n)
+                  for key in ("amplitude", "omega", "phase", "offset")))
+
+
+@dataclass
+class RunResult:
+    profile_name: str
+    controller: str
+    observer: str
+    log_path: Path
+    outcome: LoopOutcome
+    summary: JointSummary
+    joint_names: tuple[str, ...]
+    with_truth: bool
+    transient_s: float
+    wall_s: float
+    simulated_s: float
+
+
+def log_path_for(log_dir: Path, profile_name: str, controller: str, now: datetime) -> Path:
+    stem = f"{now:%Y%m%d-%H%M%S}-{profile_name}-{controller}"
+    path, i = log_dir / f"{stem}.mcap", 2
+    while path.exists():
+        path, i = log_dir / f"{stem}-{i}.mcap", i + 1
+    return path
+
+
+def run_metadata(lp: LoadedProfile, controller: str, observer: str) -> dict[str, str]:
+    resolved = lp.profile.model_copy(deep=True)
+    resolved.controllers = [controller]
+    resolved.observer.kind = observer
+    return {
+        "profile_name": lp.source.stem,
+        "profile_source": str(lp.source),
+        "profile": yaml.safe_dump(resolved.model_dump(mode="json"), sort_keys=False),
+        "controller": controller,
+        "observer": observer,
+        "seed": str(lp.profile.seed),
+        "rate_hz": repr(lp.profile.rate_hz),
+        "duration_s": repr(lp.profile.duration_s),
+        "plant": lp.profile.plant.kind,
+        "hilctl_version": hilctl.__version__,
+        "pinocchio_version": pin.__version__,
+        "numpy_version": np.__version__,
+        "python_version": platform.python_version(),
+        "command": " ".join(sys.argv),
+    }
+
+
+class Experiment:
+    """One run of one strategy, built and checked from the profile before anything starts."""
+
+    def __init__(self, lp: LoadedProfile, controller: str):
+        p = lp.profile
+        self.lp, self.controller = lp, controller
+        self.dt = 1.0 / p.rate_hz
+        self.n_cycles = max(1, round(p.duration_s * p.rate_hz))
+        self.robot = robot = load_robot(lp)
+        n, limits = robot.n, robot.limits
+        self.observer_kind = p.observer_for(controller)
+        tau_max = limits.tau_max if p.safety.torque_limit is None else per_joint(lp, "safety.torque_limit", n)
+        self.plant = make_plant(lp, robot, self.dt)
+        self.stats = RunStats(n, p.transient_s)
+        self.parts = dict(
+            plant=self.plant,
+            observer=make_observer(self.observer_kind, p, robot, self.dt),
+            controller=make_controller(controller, lp, robot),
+            shaper=Shaper(tau_max, limits.q_min, limits.q_max, limits.v_max, self.dt, p.safety.torque_rate_limit),
+            supervisor=Supervisor(limits.q_min, limits.q_max, limits.v_max, p.safety.position_margin,
+                                  p.safety.velocity_margin, p.safety.max_tracking_error),
+            trajectory=make_trajectory(lp, n),
+            clock=SimClock(self.dt),
+            stats=self.stats,
+            inertia_times=obs.NominalDynamics(robot.nominal).inertia_times,
+            n_cycles=self.n_cycles,
+        )
+
+    def run(self, progress: Callable[[int], None] | None = None) -> RunResult:
+        lp, p = self.lp, self.lp.profile
+        path = log_path_for(Path(p.log.dir), lp.source.stem, self.controller, datetime.now(timezone.utc))
+        started = time.perf_counter()
+        log = RunLog(path, self.robot.n, self.plant.has_truth, run_metadata(lp, self.controller, self.observer_kind))
+        try:
+            outcome = run_loop(LoopParts(log=log, **self.parts), progress)
+        finally:
+            log.close()
+        return RunResult(
+            profile_name=lp.source.stem,
+            controller=self.controller,
+            observer=self.observer_kind,
+            log_path=path,
+            outcome=outcome,
+            summary=self.stats.summary(),
+            joint_names=self.robot.joint_names,
+            with_truth=self.plant.has_truth,
+            transient_s=p.transient_s,
+            wall_s=time.perf_counter() - started,
+            simulated_s=outcome.cycles * self.dt,
+        )

@@ -1,0 +1,1 @@
+"""Plants: the simulated arm (and, later, the arm on a CAN bus)."""

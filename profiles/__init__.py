@@ -1,0 +1,1 @@
+"""Experiment profiles shipped with hilctl (installed as the package hilctl.profiles)."""
