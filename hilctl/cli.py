@@ -79,8 +79,7 @@ def _print_summary(result) -> None:
         title=f"{result.profile_name} · {result.controller} (observer {result.observer}) · "
               f"{result.simulated_s:.2f} s in {result.wall_s:.2f} s wall",
         title_justify="left",
-        caption=f"e = q_d − q against the {truth} position; mean |e| after the transient "
-                f"(t ≥ {result.transient_s:g} s)",
+        caption=f"e = q_d − q ({truth} q); 'after' = t ≥ {result.transient_s:g} s",
         caption_justify="left",
     )
     table.add_column("joint", no_wrap=True)

@@ -8,7 +8,11 @@ the log was opened. JSON has no NaN/inf: non-finite values are written as null, 
 
 from __future__ import annotations
 
+import gc
+import io
+import itertools
 import math
+import operator
 import queue
 import struct
 import threading
@@ -19,10 +23,12 @@ from pathlib import Path
 import numpy as np
 import orjson
 import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, get_chunk_data_stream
 from mcap.writer import CompressionType, Writer
 
 from hilctl import __version__
@@ -222,52 +228,104 @@ class LogData:
 
 # What a torn or damaged file can raise from inside the mcap reader.
 _TORN = (McapError, struct.error, EOFError, ValueError, KeyError, zstandard.ZstdError)
+_RECORD, _CHANNEL_ID = struct.Struct("<BQ"), struct.Struct("<H")
 
 
 class _Malformed(Exception):
     """Bad message content: kept apart from _TORN so that it is reported, not 'recovered'."""
 
 
+def _chunk_records(chunk: Chunk) -> tuple[list, list]:
+    """(channel id, payload) of each message in a chunk, and its other records; all or nothing.
+    mcap's breakup_chunk makes Python objects per message (~12 µs each): too slow for 600k."""
+    stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+    data, messages, others, end = stream.read(size), [], [], 0
+    while end < size:
+        opcode, length = _RECORD.unpack_from(data, end)
+        start, end = end + 9, end + 9 + length
+        if opcode == Opcode.MESSAGE:
+            messages.append((_CHANNEL_ID.unpack_from(data, start)[0], data[start + 22 : end]))
+        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+            cls = Schema if opcode == Opcode.SCHEMA else Channel
+            others.append(cls.read(ReadDataStream(io.BytesIO(data[start:end]))))
+    if end != size:
+        raise McapError("chunk records overrun the chunk")
+    return messages, others
+
+
 class _Collector:
-    """Decodes messages as they stream in and turns rows into arrays every BLOCK messages, so
-    memory holds numpy blocks rather than millions of small Python lists."""
+    """Gathers records in file order and decodes /hil/cycle payloads BLOCK at a time, so memory
+    holds numpy blocks rather than millions of small Python lists."""
 
     BLOCK = 8192
 
     def __init__(self) -> None:
         self.metadata: dict[str, str] = {}
         self.events: list[dict] = []
-        self.pending: list[dict] = []
+        self.schemas: dict[int, bytes] = {}
+        self.topics: dict[int, str] = {}
+        self.fields: tuple[str, ...] | None = None  # None until the /hil/cycle channel is seen
+        self.n = self.count = 0
+        self.pending: list[bytes] = []
         self.blocks: list[tuple] = []
-        self.fields: tuple[str, ...] | None = None  # None until the /hil/cycle schema is seen
-        self.n = 0
+
+    def record(self, rec) -> None:
+        if isinstance(rec, Chunk):
+            messages, others = _chunk_records(rec)
+            for r in others:
+                self.record(r)
+            for channel_id, data in messages:
+                self.message(channel_id, data)
+        elif isinstance(rec, Message):
+            self.message(rec.channel_id, rec.data)
+        elif isinstance(rec, Schema):
+            self.schemas[rec.id] = rec.data
+        elif isinstance(rec, Channel):
+            self.topics[rec.id] = rec.topic
+            if rec.topic == CYCLE_TOPIC and self.fields is None:
+                self.set_schema(self.schemas.get(rec.schema_id, b""))
+        elif isinstance(rec, Metadata) and rec.name == METADATA_NAME:
+            self.metadata.update(rec.metadata)
 
     def set_schema(self, data: bytes) -> None:
         try:
             props = orjson.loads(data)["properties"]
             fields = tuple(name for name, p in props.items() if p.get("type") == "array")
-            self.n = int(props[fields[0]]["minItems"]) if fields else 0
-        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            self.n = int(props[fields[0]]["minItems"])
+        except (ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
             raise _Malformed(f"{CYCLE_TOPIC} schema is not a hilctl.Cycle JSON schema") from exc
         self.fields = fields
 
-    def message(self, topic: str, data: bytes) -> None:
-        try:
-            (self.pending if topic == CYCLE_TOPIC else self.events).append(orjson.loads(data))
-        except ValueError as exc:
-            raise _Malformed(f"{topic} message is not JSON ({exc})") from exc
-        if len(self.pending) >= self.BLOCK:
-            self.flush()
+    def message(self, channel_id: int, data: bytes) -> None:
+        topic = self.topics.get(channel_id)
+        if topic == CYCLE_TOPIC:
+            self.pending.append(data)
+            self.count += 1
+            if len(self.pending) >= self.BLOCK:
+                self.flush()
+        elif topic == EVENT_TOPIC:
+            try:
+                self.events.append(orjson.loads(data))
+            except ValueError as exc:
+                raise _Malformed(f"{EVENT_TOPIC} message is not JSON ({exc})") from exc
 
     def flush(self) -> None:
-        rows, self.pending = self.pending, []
+        data, self.pending = self.pending, []
+        get, shape = operator.itemgetter(*self.fields), (len(data), len(self.fields), self.n)
         try:
-            k = np.array([r["k"] for r in rows], dtype=np.int64)
-            t = np.array([r["t"] for r in rows], dtype=np.float64)  # None (was NaN) -> nan
-            arrays = [np.array([r[f] for r in rows], dtype=np.float64).reshape(len(rows), self.n) for f in self.fields]
-        except (KeyError, TypeError, ValueError) as exc:
-            raise _Malformed(f"{CYCLE_TOPIC} message does not match its schema ({exc!r})") from exc
-        self.blocks.append((k, t, arrays))
+            rows = list(map(orjson.loads, data))
+            k = np.fromiter(map(operator.itemgetter("k"), rows), np.int64, len(rows))
+            t = np.array(list(map(operator.itemgetter("t"), rows)), np.float64)  # null -> NaN
+            flat = itertools.chain.from_iterable(itertools.chain.from_iterable(map(get, rows)))
+            try:  # fromiter is ~3x faster than np.array on nested lists, but refuses null
+                values = np.fromiter(flat, np.float64, math.prod(shape)).reshape(shape)
+                if next(flat, None) is not None:
+                    raise ValueError("an array is longer than its schema says")
+            except TypeError:
+                values = np.array(list(map(get, rows)), np.float64).reshape(shape)
+        except (ValueError, KeyError, TypeError) as exc:
+            raise _Malformed(f"{CYCLE_TOPIC} message does not match its schema ({exc})") from exc
+        self.blocks.append((k, t, values))
 
 
 def _read_indexed(f, c: _Collector) -> None:
@@ -275,35 +333,23 @@ def _read_indexed(f, c: _Collector) -> None:
     summary = reader.get_summary()
     if summary is None:
         raise McapError("no summary section")
-    for ch in summary.channels.values():
-        if ch.topic == CYCLE_TOPIC and ch.schema_id in summary.schemas:
-            c.set_schema(summary.schemas[ch.schema_id].data)
-    for m in reader.iter_metadata():
-        if m.name == METADATA_NAME:
-            c.metadata.update(m.metadata)
-    if c.fields is not None:
-        for _, channel, msg in reader.iter_messages([CYCLE_TOPIC, EVENT_TOPIC], log_time_order=False):
-            c.message(channel.topic, msg.data)
+    for rec in [*summary.schemas.values(), *summary.channels.values(), *reader.iter_metadata()]:
+        c.record(rec)
+    for index in sorted(summary.chunk_indexes, key=lambda i: i.chunk_start_offset):
+        f.seek(index.chunk_start_offset + 9)  # past opcode and length, as mcap's SeekingReader does
+        c.record(Chunk.read(ReadDataStream(f)))
+    counts = summary.statistics.channel_message_counts if summary.statistics else {}
+    expected = sum(n for ch, n in counts.items() if c.topics.get(ch) == CYCLE_TOPIC)
+    if counts and c.count != expected:
+        raise McapError(f"read {c.count} cycles, the summary says {expected}")
 
 
 def _read_stream(f, c: _Collector) -> None:
-    # Record by record. The reader decodes a whole chunk before yielding from it, so stopping at
+    # Record by record: a chunk is parsed whole before any of its messages is kept, so stopping at
     # the first error keeps every intact chunk and nothing from the torn one.
-    schemas: dict[int, bytes] = {}
-    topics: dict[int, str] = {}
     try:
-        for rec in StreamReader(f, validate_crcs=True).records:
-            if isinstance(rec, Message):
-                if topics.get(rec.channel_id) in (CYCLE_TOPIC, EVENT_TOPIC):
-                    c.message(topics[rec.channel_id], rec.data)
-            elif isinstance(rec, Schema):
-                schemas[rec.id] = rec.data
-            elif isinstance(rec, Channel):
-                topics[rec.id] = rec.topic
-                if rec.topic == CYCLE_TOPIC and c.fields is None and rec.schema_id in schemas:
-                    c.set_schema(schemas[rec.schema_id])
-            elif isinstance(rec, Metadata) and rec.name == METADATA_NAME:
-                c.metadata.update(rec.metadata)
+        for rec in StreamReader(f, emit_chunks=True).records:
+            c.record(rec)
     except _TORN:
         pass
 
@@ -312,35 +358,36 @@ def read_log(path) -> LogData:
     """Read a run log; a file cut short is recovered from its intact chunks (complete=False)."""
     path = Path(path)
     what = f"cannot read log {path}"
+    gc_was_enabled = gc.isenabled()
+    gc.disable()  # millions of short-lived lists and floats would trigger useless full collections
     try:
         with open(path, "rb") as f:
             if f.read(len(_MAGIC)) != _MAGIC:
                 raise LogError(f"{what}: {'not an MCAP file' if f.tell() else 'file is empty'}")
             size = f.seek(0, 2)
             f.seek(size - len(_MAGIC))
-            # A finished file ends with the magic too (64: magic, header, footer, magic).
-            complete = size >= 64 and f.read() == _MAGIC
-            c = _Collector()
+            complete = size >= 64 and f.read() == _MAGIC  # a finished file ends with the magic too
             if complete:
                 try:
                     f.seek(0)
-                    _read_indexed(f, c)
+                    _read_indexed(f, c := _Collector())
                 except _TORN:
                     complete = False
             if not complete:
                 f.seek(0)
                 _read_stream(f, c := _Collector())
             if c.fields is None:
-                raise LogError(
-                    f"{what}: no {CYCLE_TOPIC} channel (not a hilctl log, or cut short before its first chunk)"
-                )
+                raise LogError(f"{what}: no {CYCLE_TOPIC} channel (not a hilctl log, or cut short early)")
             c.flush()
     except OSError as exc:
         raise LogError(f"{what}: {_reason(exc)}") from exc
     except _Malformed as exc:
         raise LogError(f"{what}: {exc}") from exc
+    finally:
+        if gc_was_enabled:
+            gc.enable()
     k, t = (np.concatenate([b[i] for b in c.blocks]) for i in (0, 1))  # flush() made at least one
-    fields = {f: np.concatenate([b[2][i] for b in c.blocks]) for i, f in enumerate(c.fields)}
+    fields = {f: np.concatenate([b[2][:, i] for b in c.blocks]) for i, f in enumerate(c.fields)}
     if np.any(np.diff(k) < 0):  # written in order, so only a hand-made file gets here
         order = np.argsort(k, kind="stable")
         k, t, fields = k[order], t[order], {f: a[order] for f, a in fields.items()}

@@ -167,8 +167,12 @@ class LoadedProfile(BaseModel):
 
 
 def shipped_profiles() -> dict[str, Path]:
-    folder = resources.files("hilctl.profiles")
-    return {Path(p.name).stem: Path(str(p)) for p in folder.iterdir() if p.name.endswith(".yaml")}
+    try:
+        folder = Path(str(resources.files("hilctl.profiles")))
+    except ModuleNotFoundError:
+        # Imported from a source checkout without installing: the profiles sit beside the package.
+        folder = Path(__file__).resolve().parents[1] / "profiles"
+    return {p.stem: p for p in sorted(folder.glob("*.yaml"))}
 
 
 def find_profile(name_or_path: str) -> Path:

@@ -1,0 +1,96 @@
+"""The simulated arm and the closed loop: integrator accuracy, reproducibility, tracking."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from hilctl.experiment import Experiment
+from hilctl.log import read_log
+from hilctl.profile import load_profile
+
+
+def run(tmp_path, controller="e-e-nftsmc", *overrides):
+    lp = load_profile("sim", [f"log.dir={tmp_path}", *overrides])
+    return Experiment(lp, controller).run()
+
+
+@pytest.mark.parametrize("controller", ["e-e-nftsmc", "nftsmc"])
+def test_halving_the_integration_step_changes_a_1s_closed_loop_run_by_under_a_microradian(tmp_path, controller):
+    """RK4 at the control period is converged: two substeps move q_true by < 1 µrad over 1 s of closed loop.
+
+    1 µrad is 1 % of the sensor noise (0.1 mrad), so the step size cannot change any reported figure.
+    The measured change is ≈ 6e-8 rad (one substep vs two) and ≈ 3e-9 (two vs four), a 4th-order ratio.
+    """
+    q = {}
+    for substeps in (1, 2):
+        result = run(tmp_path, controller, "duration_s=1", f"plant.substeps={substeps}")
+        q[substeps] = read_log(result.log_path).fields["q_true"]
+    assert q[1].shape == q[2].shape == (1000, 6)
+    assert np.max(np.abs(q[1] - q[2])) < 1e-6
+
+
+def test_the_plant_integrates_the_true_arms_dynamics(tmp_path):
+    """With no control input (and no friction) the arm falls as the true model's aba predicts."""
+    lp = load_profile("sim", [f"log.dir={tmp_path}", "plant.noise_std=0", "disturbance.kind=none",
+                              "plant.friction.viscous=0", "plant.friction.coulomb=0",
+                              "plant.q0=[0, -1.0, 0.5, 0, 0, 0]"])
+    exp = Experiment(lp, "e-e-nftsmc")
+    plant, model = exp.plant, exp.robot.true
+    q0 = plant.q.copy()
+    y = plant.exchange(np.zeros(6))
+    qdd0 = pin.aba(model, model.createData(), q0, np.zeros(6), np.zeros(6))
+    dt = exp.dt
+    assert np.allclose(y, q0 + 0.5 * qdd0 * dt**2, atol=1e-9)  # O(dt³) remainder ≈ 1e-10 rad
+    assert np.allclose(plant.v, qdd0 * dt, rtol=1e-3)
+
+
+def test_lumped_disturbance_truth_closes_the_nominal_model(tmp_path):
+    """d_true is what the nominal model misses: M0(q)·q̈ + n0(q, q̇) = τ + d at the sample instant."""
+    lp = load_profile("sim", [f"log.dir={tmp_path}"])
+    exp = Experiment(lp, "e-e-nftsmc")
+    plant = exp.plant
+    tau = np.array([5.0, -20.0, 3.0, 0.5, -0.2, 0.1])
+    for _ in range(50):
+        plant.exchange(tau)
+    q, v, d = plant.truth()
+    qdd = plant.accel(plant.t, q, v, tau)
+    nominal = exp.robot.nominal
+    data = nominal.createData()
+    M = pin.crba(nominal, data, q)
+    M = np.triu(M) + np.triu(M, 1).T
+    assert np.allclose(M @ qdd + pin.nonLinearEffects(nominal, data, q, v), tau + d, atol=1e-9)
+    # The arm is 20 % heavier and has friction, so d is not small: it is what the observers must find.
+    assert np.max(np.abs(d)) > 0.1
+
+
+def test_a_run_is_reproducible_from_its_seed(tmp_path):
+    a = read_log(run(tmp_path, "e-e-nftsmc", "duration_s=0.2", "seed=5").log_path)
+    b = read_log(run(tmp_path, "e-e-nftsmc", "duration_s=0.2", "seed=5").log_path)
+    c = read_log(run(tmp_path, "e-e-nftsmc", "duration_s=0.2", "seed=6").log_path)
+    assert np.array_equal(a.fields["q_meas"], b.fields["q_meas"])
+    assert np.array_equal(a.fields["tau_applied"], b.fields["tau_applied"])
+    assert not np.array_equal(a.fields["q_meas"], c.fields["q_meas"])
+
+
+def test_encoder_quantisation_puts_measurements_on_the_count_grid(tmp_path):
+    step = 2 * np.pi / 2**14
+    log = read_log(run(tmp_path, "e-e-nftsmc", "duration_s=0.05", f"plant.quantization={step}").log_path)
+    counts = log.fields["q_meas"] / step
+    assert np.allclose(counts, np.round(counts), atol=1e-6)
+
+
+def test_ee_nftsmc_tracks_the_sim_profile(tmp_path):
+    """The default experiment tracks: mean |q_d − q_true| after 2 s stays below 2.5 mrad on every joint.
+
+    Why 2.5 mrad: what remains after the transient is the EKF-ESO's lag behind the disturbance's
+    2π rad/s components, largest on the light wrist joints (measured 0.07–1.7 mrad, joint 6 worst).
+    The bound leaves ~45 % margin for platform differences in floating point, and still fails if the
+    disturbance compensation breaks: without it (nftsmc, same seed) joints 4–6 sit at 13–77 mrad.
+    """
+    result = run(tmp_path, "e-e-nftsmc")
+    assert result.outcome.cycles == 10_000 and not result.outcome.fault
+    log = read_log(result.log_path)
+    after = log.t >= 2.0
+    mean_abs_e = np.mean(np.abs(log.fields["q_des"][after] - log.fields["q_true"][after]), axis=0)
+    assert np.all(mean_abs_e < 2.5e-3), mean_abs_e
+    assert np.allclose(mean_abs_e, result.summary.mean_e_after)  # the run summary agrees with the log
