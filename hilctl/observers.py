@@ -114,9 +114,9 @@ class HanESO(Observer):
     def update(self, y, tau_prev):
         dt = self.dt
         b1, b2, b3 = self.beta
-        f0 = self.dyn.accel(self.q, self.qd, tau_prev)
-        self.q += dt * self.qd
-        self.qd += dt * (self.a + f0)
+        qdd = self.dyn.accel(self.q, self.qd, tau_prev) + self.a
+        self.q += dt * self.qd + 0.5 * dt * dt * qdd
+        self.qd += dt * qdd
         err = self.q - y
         self.q -= dt * b1 * err
         self.qd -= dt * b2 * fal(err, self.alpha1, self.delta)
@@ -175,20 +175,25 @@ class EkfEso(Observer):
         self.P = IKH @ P @ IKH.T + K @ self.R @ K.T
 
 
-def steady_state_gain(dt: float, q3: np.ndarray, r: float, iterations: int = 100_000,
-                      tol: float = 1e-13) -> np.ndarray:
-    """Steady-state Kalman gain (3,) of the triple integrator [q, q̇, a] measured in q (Riccati iteration)."""
+def steady_state_gain(dt: float, q3: np.ndarray, r: float, max_doublings: int = 64) -> np.ndarray:
+    """Steady-state Kalman gain (3,) of the triple integrator [q, q̇, a] measured in q.
+
+    The prior covariance solves the filter's discrete algebraic Riccati equation; the structured
+    doubling algorithm gets it to machine precision in a few dozen steps, where plain Riccati
+    iteration needs thousands and stops short for slow filters.
+    """
     F = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
-    P = np.eye(3)
-    K = np.zeros(3)
-    for _ in range(iterations):
-        Pp = F @ P @ F.T + q3
-        K_new = Pp[:, 0] / (Pp[0, 0] + r)
-        P = Pp - np.outer(K_new, Pp[0])
-        if np.max(np.abs(K_new - K)) < tol:
-            return K_new
-        K = K_new
-    return K
+    eye = np.eye(3)
+    A, G, P = F.T.copy(), np.zeros((3, 3)), q3.copy()
+    G[0, 0] = 1.0 / r  # Hᵀ R⁻¹ H with H = [1 0 0]
+    for _ in range(max_doublings):
+        W = np.linalg.inv(eye + G @ P)
+        A, G, P_next = A @ W @ A, G + A @ W @ G @ A.T, P + A.T @ P @ W @ A
+        converged = np.allclose(P_next, P, rtol=1e-15, atol=0.0)
+        P = P_next
+        if converged:
+            break
+    return P[:, 0] / (P[0, 0] + r)
 
 
 class KfEso(Observer):

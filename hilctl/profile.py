@@ -23,7 +23,6 @@ PerJoint = float | list[float]
 NonNegativePerJoint = NonNegativeFloat | list[NonNegativeFloat]
 PositivePerJoint = PositiveFloat | list[PositiveFloat]
 ControllerName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
-ObserverKind = Literal["none", "eso", "ekf-eso", "kf-eso"]
 
 
 class Section(BaseModel):
@@ -84,7 +83,7 @@ class KalmanConfig(Section):
 
 
 class ObserverConfig(Section):
-    kind: Literal["auto"] | ObserverKind = "auto"
+    kind: Literal["auto", "none", "eso", "ekf-eso", "kf-eso"] = "auto"
     eso: EsoConfig = EsoConfig()
     kalman: KalmanConfig = KalmanConfig()
 
@@ -224,10 +223,22 @@ def _read_with_bases(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     if not isinstance(base, str):
         raise ProfileError(f"{path}: extends = {base!r}: expected a profile name or path")
     sibling = path.parent / f"{base}.yaml"
-    base_path = sibling if sibling.is_file() else find_profile(base)
+    try:
+        base_path = sibling if sibling.is_file() else find_profile(base)
+    except ProfileError as exc:
+        raise ProfileError(f"{path}: extends = {base!r}: {exc}") from None
     if base_path.resolve() in seen:
         raise ProfileError(f"{path}: extends = {base!r}: profiles extend each other in a loop")
-    return _merge(_read_with_bases(base_path, (*seen, path.resolve())), data)
+    base_data = _read_with_bases(base_path, (*seen, path.resolve()))
+    _validate(base_data, base_path, {})  # a base's own mistakes are reported against the base's file
+    return _merge(base_data, data)
+
+
+def _validate(data: dict[str, Any], path: Path, overridden: dict[str, str]) -> Profile:
+    try:
+        return Profile.model_validate(data)
+    except ValidationError as exc:
+        raise ProfileError(_describe(exc, path, overridden)) from None
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -252,10 +263,21 @@ def _apply(data: dict[str, Any], keys: list[str], value: Any, label: str) -> Non
     node[keys[-1]] = value
 
 
+_UNION_TAGS = ("function-", "literal", "list[", "float", "int", "constrained-", "union[")
+
+
+def _clean(loc: tuple) -> list[str]:
+    return [str(p) for p in loc if not str(p).startswith(_UNION_TAGS)]
+
+
 def _describe(exc: ValidationError, path: Path, overridden: dict[str, str]) -> str:
     """One line for the first problem: where (file and key, or the --set/option that caused it) and why."""
-    err = exc.errors()[0]
-    loc = [str(p) for p in err["loc"] if not str(p).startswith(("function-", "literal", "list[", "float", "int"))]
+    errors = exc.errors()
+    first = _clean(errors[0]["loc"])
+    # A per-joint value is `number | list of numbers`, so pydantic reports a failure per branch; of
+    # those on the first field, the deepest is the specific one (the bad element, not "not a number").
+    err = max((e for e in errors if _clean(e["loc"])[:len(first)] == first), key=lambda e: len(e["loc"]))
+    loc = _clean(err["loc"])
     key = ".".join(p for p in loc if not p.isdigit()) or "(top level)"
     index = next((p for p in loc if p.isdigit()), None)
     # A --set of a.b.c may surface as an error at a.b (a cross-field rule) or at a (an unknown section).
@@ -265,13 +287,16 @@ def _describe(exc: ValidationError, path: Path, overridden: dict[str, str]) -> s
         where = f"{path}: {key}" + (f"[{index}]" if index is not None else "")
     else:
         where = culprit[1] if culprit[0] == key else f"{culprit[1]} ({key})"
-    more = len(exc.errors()) - 1
+    more = len({tuple(p for p in _clean(e["loc"]) if not p.isdigit()) for e in errors}) - 1
     suffix = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
     if err["type"] == "extra_forbidden":
         return f"{where}: unknown key{suffix}"
     msg = err["msg"].removeprefix("Value error, ")
     value = err.get("input")
-    shown = "" if culprit is not None or isinstance(value, dict) else f" = {value!r}"
+    if culprit is not None:
+        shown = "" if index is None else f": [{index}] = {value!r}"
+    else:
+        shown = "" if isinstance(value, dict) else f" = {value!r}"
     return f"{where}{shown}: {msg}{suffix}"
 
 
@@ -293,8 +318,5 @@ def load_profile(
         if value is not None:
             _apply(data, key.split("."), value, flag)
             overridden[key] = flag
-    try:
-        profile = Profile.model_validate(data)
-    except ValidationError as exc:
-        raise ProfileError(_describe(exc, path, overridden)) from None
+    profile = _validate(data, path, overridden)
     return LoadedProfile(profile=profile, source=path, overridden=overridden)

@@ -271,11 +271,6 @@ def test_list_element_of_wrong_type(tmp_path):
     assert "42" in msg
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "bug: per-joint fields are `float | list[float]`; _describe reports pydantic's first error (the "
-    "float branch), so the message names `plant.friction.viscous.constrained-float` and the whole list, "
-    "not the element: '<file>: plant.friction.viscous.constrained-float = [0.1, 'abc', ...]: "
-    "Input should be a valid number (and 1 more problem)'"))
 def test_per_joint_list_element_of_wrong_type(tmp_path):
     path = write(tmp_path, "p.yaml", "plant:\n  friction:\n    viscous: [0.1, abc, 0.3, 0.1, 0.1, 0.1]\n")
     msg = profile_error(str(path))

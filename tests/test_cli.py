@@ -1,0 +1,326 @@
+"""The `hilctl` command line through its installed entry point, in a subprocess.
+
+Runs are short (0.05-0.2 s simulated) and always write their logs under tmp_path.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+import numpy as np
+import orjson
+import pytest
+import yaml
+from mcap.reader import make_reader
+
+from hilctl import __version__ as HILCTL_VERSION
+from hilctl.controllers import PRESETS
+from hilctl.log import CYCLE_FIELDS, CYCLE_TOPIC, EVENT_TOPIC, METADATA_NAME, TRUTH_FIELDS, read_log
+
+HILCTL = Path(sys.executable).with_name("hilctl")
+PAPER_CONTROLLERS = ["nftsmc", "e-nftsmc", "e-e-nftsmc"]
+N_JOINTS = 6
+JOINTS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+LOG_NAME = re.compile(r"^(?P<stamp>\d{8}-\d{6})-(?P<profile>[a-z]+)-(?P<controller>[a-z-]+)\.mcap$")
+
+
+def hilctl(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    # A wide terminal so rich neither wraps nor truncates the text under test.
+    env = {**os.environ, "COLUMNS": "250", "LINES": "50", "NO_COLOR": "1", "TERM": "dumb"}
+    return subprocess.run([str(HILCTL), *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=120)
+
+
+def run_ok(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    proc = hilctl("run", *args, cwd=cwd)
+    assert proc.returncode == 0, f"exit {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
+    assert "Traceback" not in proc.stderr
+    return proc
+
+
+def logs_in(folder: Path) -> list[Path]:
+    return sorted(folder.glob("*.mcap")) if folder.exists() else []
+
+
+def read_raw(path: Path) -> tuple[list[dict], list[dict], dict[str, str]]:
+    """Cycles, events and the `hilctl` metadata, with the mcap library only."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        cycles = [orjson.loads(m.data) for _, _, m in reader.iter_messages(topics=[CYCLE_TOPIC])]
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        events = [orjson.loads(m.data) for _, _, m in reader.iter_messages(topics=[EVENT_TOPIC])]
+    with open(path, "rb") as f:
+        records = [m for m in make_reader(f).iter_metadata() if m.name == METADATA_NAME]
+    assert len(records) == 1
+    return cycles, events, dict(records[0].metadata)
+
+
+@pytest.fixture
+def work(tmp_path: Path) -> Path:
+    """An empty working directory (no ./profiles, no ./logs) for the subprocess."""
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    return cwd
+
+
+@pytest.fixture(scope="module")
+def sim_run(tmp_path_factory) -> tuple[subprocess.CompletedProcess, Path]:
+    root = tmp_path_factory.mktemp("sim_run")
+    log_dir = root / "logs"
+    proc = run_ok("--profile", "sim", "--duration", "0.2", "--set", f"log.dir={log_dir}", cwd=root)
+    return proc, log_dir
+
+
+# --- help and listing -----------------------------------------------------------------------------
+
+
+def test_entry_point_is_installed():
+    assert HILCTL.is_file(), HILCTL
+
+
+def test_top_level_help(work):
+    proc = hilctl("--help", cwd=work)
+    assert proc.returncode == 0
+    assert "Usage: hilctl" in proc.stdout
+    assert "run" in proc.stdout and "profiles" in proc.stdout
+
+
+def test_run_help_lists_the_options(work):
+    proc = hilctl("run", "--help", cwd=work)
+    assert proc.returncode == 0, proc.stderr
+    for option in ("--profile", "--set", "--duration", "--controller", "--seed"):
+        assert option in proc.stdout, option
+
+
+def test_profiles_lists_the_shipped_ones_with_descriptions(work):
+    proc = hilctl("profiles", cwd=work)
+    assert proc.returncode == 0, proc.stderr
+    lines = {line.split()[0]: " ".join(line.split()[1:]) for line in proc.stdout.splitlines() if line.strip()}
+    for name in ("sim", "paper"):
+        description = yaml.safe_load((Path(__file__).parents[1] / "profiles" / f"{name}.yaml").read_text())[
+            "description"]
+        assert lines[name] == description
+
+
+def test_profiles_includes_local_profiles(work):
+    (work / "profiles").mkdir()
+    (work / "profiles" / "mine.yaml").write_text("description: my own profile\nextends: sim\n")
+    proc = hilctl("profiles", cwd=work)
+    assert proc.returncode == 0, proc.stderr
+    assert re.search(r"^\s*mine\s+my own profile\s*$", proc.stdout, re.M), proc.stdout
+    assert re.search(r"^\s*sim\s", proc.stdout, re.M)
+
+
+# --- a sim run ------------------------------------------------------------------------------------
+
+
+def test_sim_run_prints_a_per_joint_table_and_the_log_path(sim_run):
+    proc, log_dir = sim_run
+    (path,) = logs_in(log_dir)
+    out = proc.stdout
+    assert "e-e-nftsmc" in out and "ekf-eso" in out
+    for i, joint in enumerate(JOINTS, start=1):
+        row = re.search(rf"{i} {joint}\b(.*)$", out, re.M)
+        assert row, f"no row for joint {i} {joint}:\n{out}"
+        numbers = re.findall(r"-?\d+\.\d+|—", row.group(1))
+        assert len(numbers) == 5, row.group(0)
+    assert re.search(rf"log: {re.escape(str(path))} \(200 cycles\)", out), out
+
+
+def test_sim_run_logs_200_cycles(sim_run):
+    _, log_dir = sim_run
+    (path,) = logs_in(log_dir)
+    m = LOG_NAME.match(path.name)
+    assert m and m["profile"] == "sim" and m["controller"] == "e-e-nftsmc", path.name
+    cycles, events, _ = read_raw(path)
+    assert len(cycles) == 200
+    k = np.array([c["k"] for c in cycles])
+    t = np.array([c["t"] for c in cycles])
+    assert k.tolist() == list(range(200))
+    np.testing.assert_allclose(t, k / 1000, rtol=0, atol=1e-12)
+    for c in cycles:
+        assert set(c) == {"k", "t", *CYCLE_FIELDS, *TRUTH_FIELDS}
+        for name in (*CYCLE_FIELDS, *TRUTH_FIELDS):
+            assert len(c[name]) == N_JOINTS, name
+    q_true = np.array([c["q_true"] for c in cycles])
+    assert np.all(np.isfinite(q_true))
+    kinds = [e["kind"] for e in events]
+    assert kinds[0] == "start" and kinds[-1] == "stop"
+    assert "fault" not in kinds
+
+
+def test_sim_run_metadata(sim_run):
+    _, log_dir = sim_run
+    (path,) = logs_in(log_dir)
+    _, _, meta = read_raw(path)
+    assert meta["profile_name"] == "sim"
+    assert meta["seed"] == "1"
+    assert meta["controller"] == "e-e-nftsmc"
+    assert meta["observer"] == "ekf-eso"
+    assert meta["duration_s"] == "0.2"
+    assert meta["hilctl_version"] == HILCTL_VERSION
+    for key in ("pinocchio_version", "numpy_version", "python_version"):
+        assert re.match(r"^\d+\.\d+", meta[key]), (key, meta[key])
+    profile = yaml.safe_load(meta["profile"])
+    assert isinstance(profile, dict)
+    assert profile["controllers"] == ["e-e-nftsmc"]
+    assert profile["observer"]["kind"] == "ekf-eso"
+    assert profile["seed"] == 1
+    assert profile["duration_s"] == 0.2
+    assert profile["log"]["dir"] == str(log_dir)
+
+
+def test_sim_run_log_reads_back(sim_run):
+    _, log_dir = sim_run
+    (path,) = logs_in(log_dir)
+    data = read_log(path)
+    assert data.complete and data.has_truth()
+    assert data.k.tolist() == list(range(200))
+    assert data.fields["q_meas"].shape == (200, N_JOINTS)
+
+
+def test_paper_run_writes_one_log_per_strategy(work, tmp_path):
+    log_dir = tmp_path / "logs"
+    before = datetime.now(timezone.utc).replace(microsecond=0)
+    proc = run_ok("--profile", "paper", "--duration", "0.1", "--set", f"log.dir={log_dir}", cwd=work)
+    after = datetime.now(timezone.utc)
+    paths = logs_in(log_dir)
+    assert len(paths) == 3, paths
+    by_controller = {}
+    for path in paths:
+        m = LOG_NAME.match(path.name)
+        assert m, path.name
+        assert m["profile"] == "paper"
+        stamp = datetime.strptime(m["stamp"], "%Y%m%d-%H%M%S").replace(tzinfo=timezone.utc)
+        assert before - timedelta(seconds=1) <= stamp <= after, (stamp, before, after)  # UTC, not local
+        by_controller[m["controller"]] = path
+        assert str(path) in proc.stdout
+    assert sorted(by_controller) == sorted(PAPER_CONTROLLERS)
+    for controller, path in by_controller.items():
+        cycles, events, meta = read_raw(path)
+        assert len(cycles) == 100
+        assert meta["controller"] == controller
+        assert meta["observer"] == PRESETS[controller].observer
+        assert meta["profile_name"] == "paper"
+        assert yaml.safe_load(meta["profile"])["controllers"] == [controller]
+        assert {"start", "stop"} <= {e["kind"] for e in events}
+    # The summaries come out in the profile's order.
+    positions = [proc.stdout.index(f"paper · {c} (observer") for c in PAPER_CONTROLLERS]
+    assert positions == sorted(positions)
+
+
+def test_controller_and_seed_options_take_effect(work, tmp_path):
+    log_dir = tmp_path / "logs"
+    run_ok("--controller", "ctc-pd", "--seed", "7", "--duration", "0.05", "--set", f"log.dir={log_dir}", cwd=work)
+    (path,) = logs_in(log_dir)
+    assert LOG_NAME.match(path.name)["controller"] == "ctc-pd"
+    cycles, _, meta = read_raw(path)
+    assert len(cycles) == 50
+    assert meta["controller"] == "ctc-pd"
+    assert meta["observer"] == "none"
+    assert meta["seed"] == "7"
+    profile = yaml.safe_load(meta["profile"])
+    assert profile["controllers"] == ["ctc-pd"]
+    assert profile["seed"] == 7
+
+
+def test_option_beats_set_on_the_command_line(work, tmp_path):
+    log_dir = tmp_path / "logs"
+    run_ok("--set", "seed=3", "--seed", "9", "--set", "duration_s=5", "--duration", "0.05",
+           "--set", f"log.dir={log_dir}", cwd=work)
+    (path,) = logs_in(log_dir)
+    _, _, meta = read_raw(path)
+    assert meta["seed"] == "9"
+    assert meta["duration_s"] == "0.05"
+
+
+def test_seed_makes_the_measurement_noise_reproducible(work, tmp_path):
+    def q_meas(seed: str, name: str) -> np.ndarray:
+        log_dir = tmp_path / name
+        run_ok("--seed", seed, "--duration", "0.05", "--set", f"log.dir={log_dir}", cwd=work)
+        (path,) = logs_in(log_dir)
+        data = read_log(path)
+        assert data.metadata["seed"] == seed
+        return data.fields["q_meas"]
+
+    first, again, other = q_meas("3", "a"), q_meas("3", "b"), q_meas("4", "c")
+    assert first.shape == (50, N_JOINTS)
+    np.testing.assert_array_equal(first, again)
+    assert not np.array_equal(first, other)
+
+
+# --- bad input ------------------------------------------------------------------------------------
+
+
+def write_malformed(tmp_path: Path) -> Path:
+    path = tmp_path / "broken.yaml"
+    path.write_text("description: broken\nseed: 1\nrate_hz: 1000: 5\n", encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--profile", "no-such-profile"], ["unknown profile 'no-such-profile'", "sim", "paper"]),
+    (["--set", "nope=1"], ["--set nope=1", "unknown key"]),
+    (["--duration", "0"], ["--duration", "greater than 0"]),
+    (["--duration", "-1"], ["--duration", "greater than 0"]),
+    (["--controller", "nope"], ["--controller nope", "e-e-nftsmc"]),
+    (["--seed", "-1"], ["--seed -1"]),
+    (["--set", "rate_hz.x=1"], ["--set rate_hz.x=1", "not a section"]),
+    (["--set", "rate_hz"], ["--set 'rate_hz'", "KEY=VALUE"]),
+    (["--set", "controller.reaching.eta=1.5"], ["--set controller.reaching.eta=1.5"]),
+    (["--set", "robot.armature=[1,2]"], ["--set robot.armature=[1,2]", "2 values", "6 joints"]),
+    (["--profile", "MALFORMED"], ["malformed YAML", ":3:"]),
+    (["--profile", "MISSING"], ["not found"]),
+], ids=["unknown-profile", "set-unknown-key", "duration-0", "duration-negative", "unknown-controller",
+        "negative-seed", "set-through-scalar", "set-without-equals", "set-out-of-range", "wrong-length",
+        "malformed-yaml", "missing-file"])
+def test_bad_input_is_one_error_line_and_exit_2(work, tmp_path, args, expected):
+    log_dir = tmp_path / "logs"
+    if "MALFORMED" in args:
+        path = write_malformed(tmp_path)
+        args = [str(path) if a == "MALFORMED" else a for a in args]
+        expected = [*expected, str(path)]
+    if "MISSING" in args:
+        path = tmp_path / "missing.yaml"
+        args = [str(path) if a == "MISSING" else a for a in args]
+        expected = [*expected, str(path)]
+    short = [] if "--duration" in args else ["--duration", "0.05"]  # should the error not come, stay short
+    proc = hilctl("run", *args, *short, "--set", f"log.dir={log_dir}", cwd=work)
+    assert proc.returncode == 2, f"exit {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
+    assert "Traceback" not in proc.stderr + proc.stdout
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("hilctl: error: ")
+    for text in expected:
+        assert text in lines[0], (text, lines[0])
+    assert not log_dir.exists() or not any(log_dir.iterdir())
+    assert not (work / "logs").exists()
+
+
+def test_unknown_command_is_a_usage_error(work, tmp_path):
+    log_dir = tmp_path / "logs"
+    proc = hilctl("frobnicate", "--set", f"log.dir={log_dir}", cwd=work)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr + proc.stdout
+    assert "frobnicate" in proc.stderr
+    assert not log_dir.exists()
+    assert not (work / "logs").exists()
+
+
+def test_unknown_option_is_a_usage_error(work, tmp_path):
+    proc = hilctl("run", "--frobnicate", cwd=work)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr + proc.stdout
+    assert not (work / "logs").exists()
+
+
+def test_no_arguments_shows_help(work):
+    proc = hilctl(cwd=work)
+    assert proc.returncode == 2  # no_args_is_help: click's usage-error exit code
+    assert "Traceback" not in proc.stderr + proc.stdout
+    assert "Usage: hilctl" in proc.stdout + proc.stderr
