@@ -5,6 +5,7 @@ Heavy modules (numpy, Pinocchio, mcap) are imported inside the commands so `hilc
 
 from __future__ import annotations
 
+import signal
 import sys
 
 import typer
@@ -46,15 +47,23 @@ def run(
     }
     lp = load_profile(profile, set_ or [], options)
     experiments = [Experiment(lp, name) for name in lp.profile.controllers]
+    signal.signal(signal.SIGTERM, _terminate)
     faulted = False
     for exp in experiments:
         with _progress_bar() as bar:
             task = bar.add_task(f"{lp.source.stem} · {exp.controller}", total=exp.n_cycles, sim=0.0)
             result = exp.run(lambda k, task=task, dt=exp.dt: bar.update(task, completed=k, sim=k * dt))
         _print_summary(result)
+        if result.outcome.interrupted:
+            raise typer.Exit(130)
         faulted |= result.outcome.fault
     if faulted:
         raise typer.Exit(1)
+
+
+def _terminate(signum, frame) -> None:
+    """SIGTERM ends a run like Ctrl-C: the loop stops, the log is closed with the reason."""
+    raise KeyboardInterrupt("SIGTERM")
 
 
 def _progress_bar():
@@ -130,3 +139,7 @@ def main() -> None:
     except HilctlError as exc:
         err_console.print(f"hilctl: error: {exc}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(exc.exit_code)
+    except KeyboardInterrupt:
+        # A run in progress catches Ctrl-C itself and closes its log; this is Ctrl-C anywhere else.
+        err_console.print("hilctl: interrupted", highlight=False)
+        sys.exit(130)

@@ -193,7 +193,8 @@ class Experiment:
         lp, p = self.lp, self.lp.profile
         path = log_path_for(Path(p.log.dir), lp.source.stem, self.controller, datetime.now(timezone.utc))
         started = time.perf_counter()
-        log = RunLog(path, self.robot.n, self.plant.has_truth, run_metadata(lp, self.controller, self.observer_kind))
+        log = RunLog(path, self.robot.n, self.plant.has_truth, run_metadata(lp, self.controller, self.observer_kind),
+                     lossless=isinstance(self.parts["clock"], SimClock))
         try:
             outcome = run_loop(LoopParts(log=log, **self.parts), progress)
         finally:

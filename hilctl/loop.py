@@ -39,6 +39,7 @@ class LoopOutcome:
     cycles: int
     reason: str
     fault: bool
+    interrupted: bool = False
 
 
 def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
@@ -50,7 +51,7 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
     row = np.zeros((len(log.fields), n))
     tau = np.zeros(n)
     k, t, done = 0, 0.0, 0
-    reason, fault = "completed", False
+    reason, fault, interrupted = "completed", False, False
     clock.start()
     y = plant.start()
     obs.reset(y)
@@ -85,8 +86,8 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
     except SafetyFault as exc:
         reason, fault = str(exc), True
         log.event(t, "fault", reason, f"cycle {k}")
-    except KeyboardInterrupt:
-        reason, fault = "interrupted (Ctrl-C)", True
+    except KeyboardInterrupt as exc:
+        reason, fault, interrupted = f"interrupted ({exc or 'Ctrl-C'})", True, True
     except LogError as exc:
         reason, fault = str(exc), True
     finally:
@@ -94,4 +95,4 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
         log.event(t, "stop", reason, f"{done} cycles")
     if progress is not None:
         progress(done)
-    return LoopOutcome(cycles=done, reason=reason, fault=fault)
+    return LoopOutcome(cycles=done, reason=reason, fault=fault, interrupted=interrupted)

@@ -7,8 +7,10 @@ from __future__ import annotations
 
 import os
 import re
+import signal
 import subprocess
 import sys
+import time
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
@@ -324,3 +326,29 @@ def test_no_arguments_shows_help(work):
     assert proc.returncode == 2  # no_args_is_help: click's usage-error exit code
     assert "Traceback" not in proc.stderr + proc.stdout
     assert "Usage: hilctl" in proc.stdout + proc.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_run_closes_its_log_with_the_reason(tmp_path, sig):
+    """Ctrl-C or SIGTERM mid-run: exit 130 within a couple of seconds, a complete, readable log up to the
+    interruption with a stop event that says why."""
+    proc = subprocess.Popen([str(HILCTL), "run", "--duration", "60", "--set", f"log.dir={tmp_path}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30
+    while not list(tmp_path.glob("*.mcap")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)  # well inside the loop
+    proc.send_signal(sig)
+    try:
+        _, err = proc.communicate(timeout=5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    assert proc.returncode == 130
+    assert "Traceback" not in err
+    (path,) = tmp_path.glob("*.mcap")
+    log = read_log(path)
+    assert log.complete and 0 < len(log.k) < 60_000
+    assert log.k.tolist() == list(range(len(log.k)))
+    stop = [e for e in log.events if e["kind"] == "stop"]
+    assert len(stop) == 1 and "interrupted" in stop[0]["reason"]

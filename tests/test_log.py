@@ -1,0 +1,255 @@
+"""The run log contract: what RunLog writes is checked with mcap's own reader and json, not only
+with read_log; a torn file is recovered to exactly its intact chunks, counted from the chunk index."""
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from hilctl.errors import LogError
+from hilctl.log import CYCLE_FIELDS, TRUTH_FIELDS, RunLog, read_log
+
+N_JOINTS = 6
+DT = 1e-3
+META = {"profile": "plant:\n  kind: sim\n", "version": "0.1.0", "seed": "7"}
+
+
+def write_run(path: Path, n: int, truth: bool, seed: int = 0):
+    """Log n cycles of random values through one reused buffer; return (log, expected values)."""
+    rng = np.random.default_rng(seed)
+    log = RunLog(path, N_JOINTS, truth, META)
+    buf = np.empty((len(log.fields), N_JOINTS))
+    expected = np.empty((n, *buf.shape))
+    log.event(0.0, "start", "run started", f"{n} cycles")
+    for k in range(n):
+        buf[:] = rng.standard_normal(buf.shape)
+        expected[k] = buf
+        log.write_cycle(k, k * DT, buf)
+        buf[:] = np.nan  # the caller reuses its buffer at once; the log must hold its own copy
+    log.event(n * DT, "stop", "completed", f"{n} cycles")
+    log.close()
+    return log, expected
+
+
+def mcap_messages(path: Path):
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        messages = [(ch.topic, schema, msg) for schema, ch, msg in reader.iter_messages(log_time_order=False)]
+        metadata = list(reader.iter_metadata())
+    return summary, messages, metadata
+
+
+@pytest.mark.parametrize("truth", [False, True])
+def test_round_trip_through_mcap_reader(tmp_path, truth):
+    n = 1500  # several 256 KiB chunks
+    path = tmp_path / "sub" / "run.mcap"  # parent dirs are created
+    log, expected = write_run(path, n, truth)
+    fields = CYCLE_FIELDS + (TRUTH_FIELDS if truth else ())
+    assert log.fields == fields and log.cycles_written == n and log.dropped == 0 and log.failed is None
+
+    summary, messages, metadata = mcap_messages(path)
+    cycles = [(s, m) for topic, s, m in messages if topic == "/hil/cycle"]
+    events = [(s, m) for topic, s, m in messages if topic == "/hil/events"]
+    assert len(cycles) == n and len(events) == 2
+    assert summary.statistics.message_count == n + 2 and len(summary.chunk_indexes) > 1
+    assert all(c.compression == "zstd" for c in summary.chunk_indexes)
+
+    schema = cycles[0][0]
+    assert schema.name == "hilctl.Cycle" and schema.encoding == "jsonschema"
+    doc = json.loads(schema.data)
+    assert doc["$schema"] == "https://json-schema.org/draft/2020-12/schema" and doc["type"] == "object"
+    assert set(doc["required"]) == {"k", "t", *fields} == set(doc["properties"])
+    assert all(p.get("description") for p in doc["properties"].values())
+    assert doc["properties"]["k"]["type"] == "integer"
+    assert doc["properties"]["q_des"]["minItems"] == N_JOINTS == doc["properties"]["q_des"]["maxItems"]
+    assert "N·m" in doc["properties"]["tau_applied"]["description"]
+    assert "rad/s²" in doc["properties"]["a_hat"]["description"]
+    event_doc = json.loads(events[0][0].data)
+    assert events[0][0].name == "hilctl.Event" and set(event_doc["required"]) == {"t", "kind", "reason", "detail"}
+    assert {ch.message_encoding for ch in summary.channels.values()} == {"json"}
+
+    for k, (_, msg) in enumerate(cycles):
+        body = json.loads(msg.data)
+        assert set(body) == {"k", "t", *fields}
+        assert body["k"] == k and body["t"] == k * DT
+        assert msg.log_time == msg.publish_time == log.start_ns + round(k * DT * 1e9)
+        got = np.array([body[f] for f in fields])
+        np.testing.assert_array_equal(got, expected[k])  # exact: orjson writes round-trip floats
+
+    assert [json.loads(m.data) for _, m in events] == [
+        {"t": 0.0, "kind": "start", "reason": "run started", "detail": f"{n} cycles"},
+        {"t": n * DT, "kind": "stop", "reason": "completed", "detail": f"{n} cycles"},
+    ]
+    assert [(m.name, m.metadata) for m in metadata] == [("hilctl", META)]
+
+    data = read_log(path)
+    assert data.complete and data.has_truth() is truth and data.metadata == META
+    assert data.k.dtype == np.int64 and data.t.dtype == np.float64
+    np.testing.assert_array_equal(data.k, np.arange(n))
+    np.testing.assert_array_equal(data.t, np.arange(n) * DT)
+    assert list(data.fields) == list(fields)
+    for i, f in enumerate(fields):
+        assert data.fields[f].shape == (n, N_JOINTS) and data.fields[f].dtype == np.float64
+        np.testing.assert_array_equal(data.fields[f], expected[:, i])
+    assert [e["kind"] for e in data.events] == ["start", "stop"]
+
+
+def test_non_finite_values_are_null_in_json_and_nan_when_read(tmp_path):
+    path = tmp_path / "nan.mcap"
+    with RunLog(path, N_JOINTS, False, {}) as log:
+        row = np.zeros((len(log.fields), N_JOINTS))
+        row[0, 1], row[2, 3], row[4, 0] = np.nan, np.inf, -0.0
+        log.write_cycle(0, 0.0, row)
+    _, messages, _ = mcap_messages(path)
+    body = json.loads(messages[0][2].data)
+    assert body["q_des"][1] is None and body["qdd_des"][3] is None
+    data = read_log(path)
+    assert np.isnan(data.fields["q_des"][0, 1]) and np.isnan(data.fields["qdd_des"][0, 3])
+    assert np.signbit(data.fields["q_hat"][0, 0]) and np.count_nonzero(np.isnan(data.fields["q_des"])) == 1
+
+
+def test_empty_run_reads_as_zero_cycles(tmp_path):
+    path = tmp_path / "empty_run.mcap"
+    RunLog(path, N_JOINTS, True, {"seed": "1"}).close()
+    data = read_log(path)
+    assert data.complete and data.metadata == {"seed": "1"} and data.k.shape == (0,)
+    assert data.fields["q_true"].shape == (0, N_JOINTS) and data.has_truth()
+
+
+def test_truncated_file_recovers_intact_chunks(tmp_path):
+    n = 3000
+    path = tmp_path / "run.mcap"
+    write_run(path, n, True)
+    raw = path.read_bytes()
+    cut = int(len(raw) * 0.6)
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(raw[:cut])
+
+    # Independently: the cycles in chunks that lie wholly before the cut, from the intact file's index.
+    summary, messages, _ = mcap_messages(path)
+    intact = [c for c in summary.chunk_indexes if c.chunk_start_offset + c.chunk_length <= cut]
+    assert 0 < len(intact) < len(summary.chunk_indexes)
+    last_time = max(c.message_end_time for c in intact)
+    expected = sum(1 for topic, _, m in messages if topic == "/hil/cycle" and m.log_time <= last_time)
+    assert 0 < expected < n
+
+    data = read_log(torn)
+    assert not data.complete
+    assert len(data.k) == expected
+    np.testing.assert_array_equal(data.k, np.arange(expected))
+    assert data.metadata == META and data.has_truth()
+    assert [e["kind"] for e in data.events] == ["start"]
+    full = read_log(path)
+    for f, values in data.fields.items():
+        np.testing.assert_array_equal(values, full.fields[f][:expected])
+
+
+def test_file_cut_inside_its_summary_is_still_read(tmp_path):
+    path = tmp_path / "run.mcap"
+    write_run(path, 300, False)
+    raw = path.read_bytes()
+    path.write_bytes(raw[:-40])  # footer and trailing magic gone; every chunk intact
+    data = read_log(path)
+    assert not data.complete and len(data.k) == 300 and [e["kind"] for e in data.events] == ["start", "stop"]
+
+
+def test_unreadable_files_raise_log_error_naming_the_path(tmp_path):
+    other = tmp_path / "other.mcap"
+    with open(other, "wb") as f:
+        w = Writer(f)
+        w.start()
+        ch = w.register_channel("/camera", "json", w.register_schema("x", "jsonschema", b"{}"))
+        w.add_message(ch, 1, b"{}", 1)
+        w.finish()
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    text = tmp_path / "notes.mcap"
+    text.write_text("not an mcap file at all\n")
+    cases = {tmp_path / "missing.mcap": "No such file", empty: "empty", text: "not an MCAP", other: "/hil/cycle"}
+    for path, why in cases.items():
+        with pytest.raises(LogError) as info:
+            read_log(path)
+        message = str(info.value)
+        assert str(path) in message and why in message and "\n" not in message
+
+
+def test_log_that_cannot_be_opened_raises_log_error(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(LogError, match="cannot write log .*file/run.mcap"):
+        RunLog(blocker / "run.mcap", N_JOINTS, False, {})
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_disk_full_never_raises_on_the_control_thread():
+    log = RunLog(Path("/dev/full"), N_JOINTS, True, META)
+    row = np.ones((len(log.fields), N_JOINTS))
+    for k in range(2000):  # several chunks, so writes reach the device before close
+        log.write_cycle(k, k * DT, row)
+    deadline = time.monotonic() + 10
+    while log.failed is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert isinstance(log.failed, OSError)
+    log.write_cycle(2000, 2.0, row)
+    log.event(2.0, "info", "still alive")
+    assert log.dropped >= 2
+    with pytest.raises(LogError, match="cannot write log /dev/full: No space left on device"):
+        log.close()
+    log.close()  # idempotent
+
+
+def test_bad_input_is_refused_at_the_call():
+    log = RunLog(Path(os.devnull), N_JOINTS, False, {})
+    with pytest.raises(ValueError, match="shape"):
+        log.write_cycle(0, 0.0, np.zeros((len(CYCLE_FIELDS) + 3, N_JOINTS)))
+    with pytest.raises(ValueError, match="kind"):
+        log.event(0.0, "oops")
+    log.close()
+    log.write_cycle(0, 0.0, np.zeros((len(CYCLE_FIELDS), N_JOINTS)))  # after close: dropped, no raise
+    assert log.dropped == 1
+    with pytest.raises(TypeError):
+        RunLog(Path(os.devnull), N_JOINTS, False, {"seed": 7})
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_disk_full_within_the_first_chunk_shows_at_close_and_keeps_the_run_error():
+    log = RunLog(Path("/dev/full"), N_JOINTS, False, {})
+    log.write_cycle(0, 0.0, np.zeros((len(log.fields), N_JOINTS)))  # buffered: nothing fails yet
+    with pytest.raises(LogError, match="/dev/full"):
+        log.close()
+    with pytest.raises(RuntimeError) as info:  # a log failure must not mask the error that ended the run
+        with RunLog(Path("/dev/full"), N_JOINTS, False, {}):
+            raise RuntimeError("safety fault")
+    assert any("cannot write log /dev/full" in note for note in getattr(info.value, "__notes__", []))
+
+
+def test_cycles_dropped_for_a_full_queue_are_counted_and_logged(tmp_path, monkeypatch):
+    monkeypatch.setattr("hilctl.log.MAX_QUEUED", 0)
+    path = tmp_path / "run.mcap"
+    log = RunLog(path, N_JOINTS, False, {})
+    for k in range(3):
+        log.write_cycle(k, k * DT, np.zeros((len(log.fields), N_JOINTS)))
+    log.close()
+    assert log.dropped == 3 and log.cycles_written == 0
+    data = read_log(path)
+    assert len(data.k) == 0 and [(e["kind"], e["reason"]) for e in data.events] == [("info", "dropped")]
+
+
+def test_a_lossless_log_waits_for_the_writer_instead_of_dropping(tmp_path, monkeypatch):
+    """A stepped simulation may outrun the disk; with lossless=True every cycle still lands."""
+    monkeypatch.setattr("hilctl.log.MAX_QUEUED", 10)
+    path = tmp_path / "run.mcap"
+    log = RunLog(path, N_JOINTS, False, {}, lossless=True)
+    for k in range(500):
+        log.write_cycle(k, k * DT, np.full((len(log.fields), N_JOINTS), float(k)))
+    log.close()
+    assert log.dropped == 0
+    data = read_log(path)
+    assert data.k.tolist() == list(range(500)) and data.complete
+    assert np.array_equal(data.fields["tau_applied"][:, 0], np.arange(500.0))
