@@ -51,7 +51,8 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
     row = np.zeros((len(log.fields), n))
     tau = np.zeros(n)
     k, t, done = 0, 0.0, 0
-    reason, fault, interrupted = "completed", False, False
+    # Stays so only if something unexpected (a bug) escapes the loop; the log still says so.
+    reason, fault, interrupted = "aborted by an internal error", True, False
     clock.start()
     y = plant.start()
     obs.reset(y)
@@ -83,6 +84,7 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
             if progress is not None and k % progress_every == 0:
                 progress(k)
             clock.wait_next()
+        reason, fault = "completed", False
     except SafetyFault as exc:
         reason, fault = str(exc), True
         log.event(t, "fault", reason, f"cycle {k}")

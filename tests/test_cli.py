@@ -352,3 +352,21 @@ def test_an_interrupted_run_closes_its_log_with_the_reason(tmp_path, sig):
     assert log.k.tolist() == list(range(len(log.k)))
     stop = [e for e in log.events if e["kind"] == "stop"]
     assert len(stop) == 1 and "interrupted" in stop[0]["reason"]
+
+
+def test_a_safety_fault_stops_the_run_and_is_in_the_log(tmp_path):
+    """A supervision fault ends the run: exit 1, the reason on screen, and a readable log that holds every
+    cycle up to the fault and a fault event with the same reason."""
+    proc = subprocess.run([str(HILCTL), "run", "--duration", "1", "--set", f"log.dir={tmp_path}",
+                           "--set", "safety.max_tracking_error=0.001"], capture_output=True, text=True)
+    assert proc.returncode == 1
+    assert "Traceback" not in proc.stderr and "tracking error" in proc.stderr
+    (path,) = tmp_path.glob("*.mcap")
+    log = read_log(path)
+    assert log.complete and 0 < len(log.k) < 1000
+    kinds = [e["kind"] for e in log.events]
+    assert kinds == ["start", "fault", "stop"]
+    fault = log.events[1]
+    assert "tracking error" in fault["reason"] and fault["reason"] == log.events[2]["reason"]
+    # The last logged cycle is the one before the fault: its error was still inside the limit.
+    assert np.max(np.abs(log.fields["e"][-1])) <= 0.001
