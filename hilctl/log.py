@@ -1,18 +1,16 @@
 """Run log: one MCAP file per run, readable in Foxglove and by `read_log`.
 
-Channels (JSON messages, JSON Schema 2020-12): `/hil/cycle` (`hilctl.Cycle`, one message per
-control cycle) and `/hil/events` (`hilctl.Event`); the metadata record `hilctl` holds the caller's
-strings. log_time = publish_time = start_ns + round(t * 1e9), start_ns being the wall clock when
-the log was opened. JSON has no NaN/inf: non-finite values are written as null, read back as NaN.
+Channels: `/hil/cycle` (protobuf `hilctl.Cycle`, one message per control cycle, see cycle_codec)
+and `/hil/events` (JSON, JSON Schema `hilctl.Event`); the metadata record `hilctl` holds the
+caller's strings. log_time = publish_time = start_ns + round(t * 1e9), start_ns being the wall
+clock when the log was opened.
 """
 
 from __future__ import annotations
 
 import gc
 import io
-import itertools
 import math
-import operator
 import queue
 import struct
 import threading
@@ -32,54 +30,28 @@ from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_
 from mcap.writer import CompressionType, Writer
 
 from hilctl import __version__
+from hilctl.cycle_codec import (
+    CYCLE_FIELDS,
+    MESSAGE_NAME,
+    TRUTH_FIELDS,
+    CycleLayout,
+    decode_generic,
+    file_descriptor_set,
+    message_class,
+)
 from hilctl.errors import LogError
 
 CYCLE_TOPIC, EVENT_TOPIC, METADATA_NAME = "/hil/cycle", "/hil/events", "hilctl"
 EVENT_KINDS = ("start", "stop", "fault", "info")
 # fmt: off
-CYCLE_FIELDS: tuple[str, ...] = ("q_des", "qd_des", "qdd_des", "q_meas", "q_hat", "qd_hat",
-                                 "a_hat", "d_hat", "e", "s", "tau_ctrl", "tau_applied")
-# fmt: on
-TRUTH_FIELDS: tuple[str, ...] = ("q_true", "qd_true", "d_true")
 CHUNK_SIZE = 256 * 1024  # small chunks bound what a killed run loses: the chunk being filled
 MAX_QUEUED = 60_000  # ~1 min at 1 kHz of backlog (~60 MB); past this a real-time run drops and counts
 POLL_S = 0.002  # writer thread's idle poll; adds at most this to close()
 _MAGIC = b"\x89MCAP0\r\n"
 
-_DESCRIPTIONS = {
-    "q_des": "desired joint position [rad]",
-    "qd_des": "desired joint velocity [rad/s]",
-    "qdd_des": "desired joint acceleration [rad/s²]",
-    "q_meas": "measured joint position [rad]",
-    "q_hat": "estimated joint position (observer) [rad]",
-    "qd_hat": "estimated joint velocity (observer) [rad/s]",
-    "a_hat": "estimated lumped disturbance in acceleration units [rad/s²]",
-    "d_hat": "estimated disturbance as a torque, M0(q_hat)·a_hat [N·m]",
-    "e": "tracking error e = q_des − q, q being the controller's q_hat [rad]",
-    "s": "sliding variable [rad]",
-    "tau_ctrl": "controller output torque, before safety shaping [N·m]",
-    "tau_applied": "torque applied after safety shaping, held over the next period [N·m]",
-    "q_true": "true joint position, simulation ground truth [rad]",
-    "qd_true": "true joint velocity, simulation ground truth [rad/s]",
-    "d_true": "true lumped disturbance in the nominal model's terms, simulation ground truth [N·m]",
-}
-
-
 def _schema(title: str, description: str, props: dict) -> bytes:
     head = {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, "description": description}
     return orjson.dumps({**head, "type": "object", "properties": props, "required": list(props)})
-
-
-def cycle_schema(fields: tuple[str, ...], n_joints: int) -> bytes:
-    props: dict = {
-        "k": {"type": "integer", "minimum": 0, "description": "cycle index, 0 at the first control cycle"},
-        "t": {"type": "number", "description": "time since start of the run [s]"},
-    }
-    for name in fields:
-        desc = f"{_DESCRIPTIONS[name]}; one entry per joint, null if not finite"
-        props[name] = {"type": "array", "items": {"type": "number"}, "description": desc}
-        props[name].update(minItems=n_joints, maxItems=n_joints)
-    return _schema("hilctl.Cycle", "One control cycle of a hilctl run.", props)
 
 
 EVENT_SCHEMA = _schema(
@@ -123,8 +95,11 @@ class RunLog:
             w = self._writer = Writer(self._file, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
             # The file object buffers this, so a full disk usually shows up later, via close().
             w.start(profile="", library=f"hilctl/{__version__}")
-            schema = w.register_schema("hilctl.Cycle", "jsonschema", cycle_schema(self.fields, self.n_joints))
-            self._cycle_ch = w.register_channel(CYCLE_TOPIC, "json", schema)
+            self._layout = CycleLayout(self.fields, self.n_joints)
+            schema = w.register_schema(MESSAGE_NAME, "protobuf", file_descriptor_set())
+            # The channel says which fields this run has, so a reader knows the layout before a message.
+            layout = {"fields": ",".join(self.fields), "joints": str(self.n_joints)}
+            self._cycle_ch = w.register_channel(CYCLE_TOPIC, "protobuf", schema, layout)
             schema = w.register_schema("hilctl.Event", "jsonschema", EVENT_SCHEMA)
             self._event_ch = w.register_channel(EVENT_TOPIC, "json", schema)
             w.add_metadata(METADATA_NAME, dict(metadata))
@@ -146,7 +121,7 @@ class RunLog:
         if self.failed is not None or self._closed or self._queue.qsize() >= MAX_QUEUED:
             self.dropped += 1
             return
-        # A copy, since the caller reuses its buffer; C order keeps rows contiguous for orjson.
+        # A copy, since the caller reuses its buffer.
         rows = np.array(values, dtype=np.float64, order="C")
         if rows.shape != self._shape:
             raise ValueError(f"write_cycle expects shape {self._shape}, got {rows.shape}")
@@ -172,7 +147,7 @@ class RunLog:
                 time.sleep(POLL_S)
 
     def _run(self) -> None:
-        w, fields, opt, t, ns = self._writer, self.fields, orjson.OPT_SERIALIZE_NUMPY, 0.0, self.start_ns
+        w, encode, t, ns = self._writer, self._layout.encode, 0.0, self.start_ns
         item = ()
         try:
             while (item := self._get()) is not None:
@@ -182,9 +157,7 @@ class RunLog:
                 if k is None:
                     self._add_event(ns, payload)
                     continue
-                msg = {"k": k, "t": t}
-                msg.update(zip(fields, payload, strict=True))
-                w.add_message(self._cycle_ch, ns, orjson.dumps(msg, option=opt), ns, k & 0xFFFFFFFF)
+                w.add_message(self._cycle_ch, ns, encode(k, t, payload), ns, k & 0xFFFFFFFF)
                 self._written += 1
             if self.dropped:  # say so in the log itself, where the analysis will look
                 detail = f"{self.dropped} cycles/events dropped: the log writer could not keep up"
@@ -302,9 +275,10 @@ class _Collector:
         elif isinstance(rec, Channel):
             self.topics[rec.id] = rec.topic
             if rec.topic == CYCLE_TOPIC and self.cycle_id is None:
-                props = orjson.loads(self.schemas[rec.schema_id])["properties"]
-                self.fields = tuple(name for name, p in props.items() if p.get("type") == "array")
-                self.n, self.cycle_id = int(props[self.fields[0]]["minItems"]), rec.id
+                self.fields = tuple(rec.metadata["fields"].split(","))
+                self.n, self.cycle_id = int(rec.metadata["joints"]), rec.id
+                self.layout = CycleLayout(self.fields, self.n)
+                self.schema = self.schemas[rec.schema_id]
         elif isinstance(rec, Metadata) and rec.name == METADATA_NAME:
             self.metadata.update(rec.metadata)
         elif isinstance(rec, Statistics):
@@ -312,18 +286,14 @@ class _Collector:
 
     def flush(self) -> None:
         data, self.pending = self.pending, []
-        get, shape = operator.itemgetter(*self.fields), (len(data), len(self.fields), self.n)
-        rows = list(map(orjson.loads, data))
-        k = np.fromiter(map(operator.itemgetter("k"), rows), np.int64, len(rows))
-        t = np.array(list(map(operator.itemgetter("t"), rows)), np.float64)  # null -> NaN
-        flat = itertools.chain.from_iterable(itertools.chain.from_iterable(map(get, rows)))
-        try:  # fromiter is ~2x faster than np.array on nested lists, but refuses null
-            values = np.fromiter(flat, np.float64, math.prod(shape)).reshape(shape)
-            if next(flat, None) is not None:
-                raise ValueError("an array is longer than the schema says")
-        except TypeError:
-            values = np.array(list(map(get, rows)), np.float64).reshape(shape)
-        self.blocks.append((k, t, values))
+        if not data:
+            if not self.blocks:  # a run with no cycles still reads as arrays of length 0
+                self.blocks.append((np.zeros(0, np.int64), np.zeros(0), np.zeros((0, len(self.fields), self.n))))
+            return
+        block = self.layout.decode(data)
+        if block is None:  # not hilctl's own layout (rewritten by another tool?): decode generically
+            block = decode_generic(message_class(self.schema), data, self.fields, self.n)
+        self.blocks.append(block)
 
 
 def _read_indexed(f, c: _Collector) -> None:

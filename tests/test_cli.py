@@ -18,6 +18,7 @@ import numpy as np
 import orjson
 import pytest
 import yaml
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 
 from hilctl import __version__ as HILCTL_VERSION
@@ -48,11 +49,27 @@ def logs_in(folder: Path) -> list[Path]:
     return sorted(folder.glob("*.mcap")) if folder.exists() else []
 
 
+def protobuf_class(schema):
+    """A message class from the schema stored in the log, as any protobuf reader would build it."""
+    pool = descriptor_pool.DescriptorPool()
+    for proto in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+        pool.Add(proto)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+
+
+def cycle_dict(msg) -> dict:
+    """k, t and the arrays the message carries (proto3 has no presence: empty arrays are absent)."""
+    arrays = {f.name: list(getattr(msg, f.name)) for f in msg.DESCRIPTOR.fields if f.name not in ("k", "t")}
+    return {"k": msg.k, "t": msg.t, **{name: v for name, v in arrays.items() if v}}
+
+
 def read_raw(path: Path) -> tuple[list[dict], list[dict], dict[str, str]]:
     """Cycles, events and the `hilctl` metadata, with the mcap library only."""
     with open(path, "rb") as f:
         reader = make_reader(f)
-        cycles = [orjson.loads(m.data) for _, _, m in reader.iter_messages(topics=[CYCLE_TOPIC])]
+        messages = list(reader.iter_messages(topics=[CYCLE_TOPIC]))
+    Cycle = protobuf_class(messages[0][0]) if messages else None
+    cycles = [cycle_dict(Cycle.FromString(m.data)) for _, _, m in messages]
     with open(path, "rb") as f:
         reader = make_reader(f)
         events = [orjson.loads(m.data) for _, _, m in reader.iter_messages(topics=[EVENT_TOPIC])]

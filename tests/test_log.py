@@ -1,5 +1,6 @@
-"""The run log contract: what RunLog writes is checked with mcap's own reader and json, not only
-with read_log; a torn file is recovered to exactly its intact chunks, counted from the chunk index."""
+"""The run log contract: what RunLog writes is checked with mcap's own reader and a generic protobuf
+decoder built from the file's own schema, not only with read_log; a torn file is recovered to exactly
+its intact chunks, counted from the chunk index."""
 
 import json
 import os
@@ -8,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
@@ -36,6 +38,14 @@ def write_run(path: Path, n: int, truth: bool, seed: int = 0):
     return log, expected
 
 
+def protobuf_class(schema):
+    """A message class from the schema stored in the file: the way Foxglove or any reader decodes it."""
+    pool = descriptor_pool.DescriptorPool()
+    for proto in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+        pool.Add(proto)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+
+
 def mcap_messages(path: Path):
     with open(path, "rb") as f:
         reader = make_reader(f)
@@ -61,26 +71,23 @@ def test_round_trip_through_mcap_reader(tmp_path, truth):
     assert all(c.compression == "zstd" for c in summary.chunk_indexes)
 
     schema = cycles[0][0]
-    assert schema.name == "hilctl.Cycle" and schema.encoding == "jsonschema"
-    doc = json.loads(schema.data)
-    assert doc["$schema"] == "https://json-schema.org/draft/2020-12/schema" and doc["type"] == "object"
-    assert set(doc["required"]) == {"k", "t", *fields} == set(doc["properties"])
-    assert all(p.get("description") for p in doc["properties"].values())
-    assert doc["properties"]["k"]["type"] == "integer"
-    assert doc["properties"]["q_des"]["minItems"] == N_JOINTS == doc["properties"]["q_des"]["maxItems"]
-    assert "N·m" in doc["properties"]["tau_applied"]["description"]
-    assert "rad/s²" in doc["properties"]["a_hat"]["description"]
+    assert schema.name == "hilctl.Cycle" and schema.encoding == "protobuf"
+    Cycle = protobuf_class(schema)
+    descriptor = Cycle.DESCRIPTOR
+    assert [f.name for f in descriptor.fields] == ["k", "t", *CYCLE_FIELDS, *TRUTH_FIELDS]
+    assert all(descriptor.fields_by_name[f].is_repeated for f in fields)
     event_doc = json.loads(events[0][0].data)
     assert events[0][0].name == "hilctl.Event" and set(event_doc["required"]) == {"t", "kind", "reason", "detail"}
-    assert {ch.message_encoding for ch in summary.channels.values()} == {"json"}
+    encodings = {ch.topic: ch.message_encoding for ch in summary.channels.values()}
+    assert encodings == {"/hil/cycle": "protobuf", "/hil/events": "json"}
 
     for k, (_, msg) in enumerate(cycles):
-        body = json.loads(msg.data)
-        assert set(body) == {"k", "t", *fields}
-        assert body["k"] == k and body["t"] == k * DT
+        body = Cycle.FromString(msg.data)
+        assert body.k == k and body.t == k * DT
         assert msg.log_time == msg.publish_time == log.start_ns + round(k * DT * 1e9)
-        got = np.array([body[f] for f in fields])
-        np.testing.assert_array_equal(got, expected[k])  # exact: orjson writes round-trip floats
+        got = np.array([list(getattr(body, f)) for f in fields])
+        np.testing.assert_array_equal(got, expected[k])  # exact: doubles are stored as they are
+        assert all(len(getattr(body, f)) == 0 for f in TRUTH_FIELDS if f not in fields)
 
     assert [json.loads(m.data) for _, m in events] == [
         {"t": 0.0, "kind": "start", "reason": "run started", "detail": f"{n} cycles"},
@@ -100,18 +107,42 @@ def test_round_trip_through_mcap_reader(tmp_path, truth):
     assert [e["kind"] for e in data.events] == ["start", "stop"]
 
 
-def test_non_finite_values_are_null_in_json_and_nan_when_read(tmp_path):
+def test_non_finite_values_round_trip_exactly(tmp_path):
     path = tmp_path / "nan.mcap"
     with RunLog(path, N_JOINTS, False, {}) as log:
         row = np.zeros((len(log.fields), N_JOINTS))
         row[0, 1], row[2, 3], row[4, 0] = np.nan, np.inf, -0.0
         log.write_cycle(0, 0.0, row)
     _, messages, _ = mcap_messages(path)
-    body = json.loads(messages[0][2].data)
-    assert body["q_des"][1] is None and body["qdd_des"][3] is None
+    body = protobuf_class(messages[0][1]).FromString(messages[0][2].data)
+    assert np.isnan(body.q_des[1]) and body.qdd_des[3] == np.inf
     data = read_log(path)
-    assert np.isnan(data.fields["q_des"][0, 1]) and np.isnan(data.fields["qdd_des"][0, 3])
+    assert np.isnan(data.fields["q_des"][0, 1]) and data.fields["qdd_des"][0, 3] == np.inf
     assert np.signbit(data.fields["q_hat"][0, 0]) and np.count_nonzero(np.isnan(data.fields["q_des"])) == 1
+
+
+def test_a_message_in_another_valid_encoding_is_decoded_generically(tmp_path):
+    """read_log's fast path assumes hilctl's fixed layout; a valid protobuf message in any other
+    layout (here: built by the protobuf library, k = 0 omitted as proto3 does) still reads right."""
+    path = tmp_path / "run.mcap"
+    log, expected = write_run(path, 3, False)
+    _, messages, _ = mcap_messages(path)
+    schema = next(s for topic, s, _ in messages if topic == "/hil/cycle")
+    Cycle = protobuf_class(schema)
+    other = tmp_path / "other.mcap"
+    with open(other, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema(schema.name, "protobuf", schema.data)
+        cid = w.register_channel("/hil/cycle", "protobuf", sid, {"fields": ",".join(log.fields), "joints": "6"})
+        for k in range(3):
+            msg = Cycle(k=k, t=k * DT, **{name: expected[k, i] for i, name in enumerate(log.fields)})
+            w.add_message(cid, k, msg.SerializeToString(), k)
+        w.finish()
+    data = read_log(other)
+    assert data.k.tolist() == [0, 1, 2]
+    for i, name in enumerate(log.fields):
+        np.testing.assert_array_equal(data.fields[name], expected[:, i])
 
 
 def test_empty_run_reads_as_zero_cycles(tmp_path):
@@ -253,3 +284,21 @@ def test_a_lossless_log_waits_for_the_writer_instead_of_dropping(tmp_path, monke
     data = read_log(path)
     assert data.k.tolist() == list(range(500)) and data.complete
     assert np.array_equal(data.fields["tau_applied"][:, 0], np.arange(500.0))
+
+
+@pytest.mark.parametrize("truth", [False, True])
+def test_the_fixed_layout_is_the_protobuf_encoding(truth):
+    """hilctl's hand-filled template gives the same bytes as the protobuf library (k ≠ 0, where proto3
+    would otherwise omit a default), and decodes back exactly."""
+    from hilctl.cycle_codec import CycleLayout, file_descriptor_set, message_class
+
+    fields = CYCLE_FIELDS + (TRUTH_FIELDS if truth else ())
+    layout = CycleLayout(fields, N_JOINTS)
+    values = np.random.default_rng(3).standard_normal((len(fields), N_JOINTS))
+    Cycle = message_class(file_descriptor_set())
+    reference = Cycle(k=12345, t=12.345, **{name: values[i] for i, name in enumerate(fields)})
+    assert layout.encode(12345, 12.345, values) == reference.SerializeToString()
+    k, t, decoded = layout.decode([layout.encode(7, 0.007, values), reference.SerializeToString()])
+    assert k.tolist() == [7, 12345] and t.tolist() == [0.007, 12.345]
+    np.testing.assert_array_equal(decoded, np.stack([values, values]))
+    assert layout.decode([reference.SerializeToString()[:-1]]) is None  # not the layout: caller falls back
