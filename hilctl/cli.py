@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import signal
 import sys
+from pathlib import Path
 
 import typer
 from rich.console import Console
@@ -48,7 +49,7 @@ def run(
     lp = load_profile(profile, set_ or [], options)
     experiments = [Experiment(lp, name) for name in lp.profile.controllers]
     signal.signal(signal.SIGTERM, _terminate)
-    faulted = False
+    faulted, results = False, []
     for exp in experiments:
         with _progress_bar() as bar:
             task = bar.add_task(f"{lp.source.stem} · {exp.controller}", total=exp.n_cycles, sim=0.0)
@@ -57,8 +58,23 @@ def run(
         if result.outcome.interrupted:
             raise typer.Exit(130)
         faulted |= result.outcome.fault
+        results.append(result)
+    if len(results) > 1:
+        _compare_after_run(results)
     if faulted:
         raise typer.Exit(1)
+
+
+def _compare_after_run(results) -> None:
+    """A profile with several strategies ends with their comparison, figures beside the logs."""
+    from hilctl.log import read_log
+    from hilctl.report import analyse
+
+    datas = [read_log(r.log_path) for r in results]
+    first = results[0].log_path
+    folder = first.parent / f"{first.stem.rsplit('-' + results[0].controller, 1)[0]}-compare"
+    console.rule("comparison")
+    _show_comparison(datas, [analyse(d) for d in datas], None, None, folder)
 
 
 def _terminate(signum, frame) -> None:
@@ -80,34 +96,115 @@ def _progress_bar():
 
 
 def _print_summary(result) -> None:
-    import numpy as np
+    from hilctl.render import summary_table
 
-    s = result.summary
-    truth = "true" if result.with_truth else "measured"
-    table = Table(
-        title=f"{result.profile_name} · {result.controller} (observer {result.observer}) · "
-              f"{result.simulated_s:.2f} s in {result.wall_s:.2f} s wall",
-        title_justify="left",
-        caption=f"e = q_d − q ({truth} q); 'after' = t ≥ {result.transient_s:g} s",
-        caption_justify="left",
-    )
-    table.add_column("joint", no_wrap=True)
-    for header in ("RMS e\nmrad", "max |e|\nmrad", "mean |e|\nafter, mrad", "RMS τ\nN·m", "peak |τ|\nN·m"):
-        table.add_column(header, justify="right")
-    for i, name in enumerate(result.joint_names):
-        after = s.mean_e_after[i]
-        table.add_row(
-            f"{i + 1} {name.removesuffix('_joint')}",
-            f"{s.rms_e[i] * 1e3:.3f}",
-            f"{s.max_e[i] * 1e3:.3f}",
-            "—" if np.isnan(after) else f"{after * 1e3:.3f}",
-            f"{s.rms_tau[i]:.2f}",
-            f"{s.peak_tau[i]:.2f}",
-        )
-    console.print(table)
+    console.print(summary_table(result))
     console.print(f"log: [bold]{result.log_path}[/bold] ({result.outcome.cycles} cycles)")
     if result.outcome.fault:
         err_console.print(f"[red]run stopped: {result.outcome.reason}[/red]", highlight=False)
+
+
+def _load_report(path: Path, transient: float | None, band: float):
+    from hilctl.log import read_log
+    from hilctl.report import analyse
+
+    log = read_log(path)
+    if not log.complete:
+        err_console.print(f"[yellow]warning: {path} was cut short; recovered {len(log.k)} cycles from its "
+                          "complete chunks[/yellow]", highlight=False)
+    return log, analyse(log, transient, band)
+
+
+def _write_json(target: str, data: dict) -> None:
+    import json
+
+    text = json.dumps(data, indent=2, ensure_ascii=False)
+    if target == "-":
+        print(text)
+        return
+    try:
+        Path(target).parent.mkdir(parents=True, exist_ok=True)
+        Path(target).write_text(text + "\n", encoding="utf-8")
+    except OSError as exc:
+        raise HilctlError(f"cannot write {target}: {exc.strerror}") from None
+    console.print(f"metrics: [bold]{target}[/bold]")
+
+
+def _print_figures(paths) -> None:
+    if paths:
+        console.print(f"figures in [bold]{paths[0].parent}[/bold]: {', '.join(p.name for p in paths)}")
+
+
+TRANSIENT_HELP = "Start of the 'after the transient' figures in s (default: the run's profile, transient_s)."
+BAND_HELP = "Fixed band for the second settling time, in rad."
+JSON_HELP = "Write the metrics as JSON to this file ('-' for standard output); keys in the README."
+PLOT_HELP = "Write PNG figures (tracking, error, torque, disturbance, error bars) into this folder."
+
+
+@app.command()
+def report(
+    log: Path = typer.Argument(..., help="A run log (.mcap) written by `hilctl run`."),
+    json_out: str | None = typer.Option(None, "--json", metavar="FILE", help=JSON_HELP),
+    plot: Path | None = typer.Option(None, "--plot", metavar="DIR", help=PLOT_HELP),
+    transient: float | None = typer.Option(None, "--transient", min=0.0, help=TRANSIENT_HELP),
+    band: float = typer.Option(1e-3, "--band", min=0.0, help=BAND_HELP),
+) -> None:
+    """Error, torque, observer and timing statistics of one run, per joint."""
+    from hilctl.render import report_view
+
+    data, rep = _load_report(log, transient, band)
+    if json_out != "-":
+        console.print(report_view(rep))
+    if json_out is not None:
+        _write_json(json_out, rep.to_json())
+    if plot is not None:
+        from hilctl.plots import report_figures
+
+        _print_figures(report_figures(data, plot, rep.error_reference, rep.transient_s))
+
+
+@app.command()
+def compare(
+    logs: list[Path] = typer.Argument(..., help="Two or more run logs (.mcap)."),
+    baseline: str | None = typer.Option(
+        None, "--baseline", "-b", help="The run the others are measured against: one of the LOGS, or its "
+                                       "controller name (default: the first)."),
+    json_out: str | None = typer.Option(None, "--json", metavar="FILE", help=JSON_HELP),
+    plot: Path | None = typer.Option(None, "--plot", metavar="DIR", help=PLOT_HELP),
+    transient: float | None = typer.Option(None, "--transient", min=0.0, help=TRANSIENT_HELP),
+    band: float = typer.Option(1e-3, "--band", min=0.0, help=BAND_HELP),
+) -> None:
+    """Runs side by side, per joint, with the % improvement of each over a baseline (the paper's Table 2)."""
+    if len(logs) < 2:
+        raise HilctlError("compare needs at least two logs")
+    loaded = [_load_report(path, transient, band) for path in logs]
+    _show_comparison([d for d, _ in loaded], [r for _, r in loaded], baseline, json_out, plot)
+
+
+def _show_comparison(datas, reports, baseline: str | None, json_out: str | None, plot: Path | None) -> None:
+    from hilctl.render import comparison_view
+    from hilctl.report import compare as compare_runs
+    from hilctl.report import unique_labels
+
+    labels = unique_labels(reports)
+    index = 0
+    if baseline is not None:
+        matches = [i for i, r in enumerate(reports)
+                   if baseline in (labels[i], r.label) or Path(baseline).resolve() == Path(r.path).resolve()]
+        if len(matches) != 1:
+            raise HilctlError(f"--baseline {baseline}: matches {len(matches)} of the runs; give one of "
+                              f"{', '.join(labels)} or its log path")
+        index = matches[0]
+    comp = compare_runs(reports, index)
+    if json_out != "-":
+        console.print(comparison_view(comp))
+    if json_out is not None:
+        _write_json(json_out, comp.to_json())
+    if plot is not None:
+        from hilctl.plots import compare_figures
+
+        runs = list(zip(comp.labels, datas, strict=True))
+        _print_figures(compare_figures(runs, plot, reports[0].error_reference, reports[0].transient_s))
 
 
 @app.command()

@@ -139,7 +139,8 @@ def log_path_for(log_dir: Path, profile_name: str, controller: str, now: datetim
     return path
 
 
-def run_metadata(lp: LoadedProfile, controller: str, observer: str) -> dict[str, str]:
+def run_metadata(lp: LoadedProfile, controller: str, observer: str, robot: Robot,
+                 tau_max: np.ndarray) -> dict[str, str]:
     resolved = lp.profile.model_copy(deep=True)
     resolved.controllers = [controller]
     resolved.observer.kind = observer
@@ -153,6 +154,9 @@ def run_metadata(lp: LoadedProfile, controller: str, observer: str) -> dict[str,
         "rate_hz": repr(lp.profile.rate_hz),
         "duration_s": repr(lp.profile.duration_s),
         "plant": lp.profile.plant.kind,
+        "joint_names": ",".join(robot.joint_names),
+        "torque_limit": ",".join(repr(float(x)) for x in tau_max),
+        "transient_s": repr(lp.profile.transient_s),
         "hilctl_version": hilctl.__version__,
         "pinocchio_version": pin.__version__,
         "numpy_version": np.__version__,
@@ -172,7 +176,8 @@ class Experiment:
         self.robot = robot = load_robot(lp)
         n, limits = robot.n, robot.limits
         self.observer_kind = p.observer_for(controller)
-        tau_max = limits.tau_max if p.safety.torque_limit is None else per_joint(lp, "safety.torque_limit", n)
+        self.tau_max = tau_max = (limits.tau_max if p.safety.torque_limit is None
+                                  else per_joint(lp, "safety.torque_limit", n))
         self.plant = make_plant(lp, robot, self.dt)
         self.stats = RunStats(n, p.transient_s)
         self.parts = dict(
@@ -193,7 +198,8 @@ class Experiment:
         lp, p = self.lp, self.lp.profile
         path = log_path_for(Path(p.log.dir), lp.source.stem, self.controller, datetime.now(timezone.utc))
         started = time.perf_counter()
-        log = RunLog(path, self.robot.n, self.plant.has_truth, run_metadata(lp, self.controller, self.observer_kind),
+        metadata = run_metadata(lp, self.controller, self.observer_kind, self.robot, self.tau_max)
+        log = RunLog(path, self.robot.n, self.plant.has_truth, metadata,
                      lossless=isinstance(self.parts["clock"], SimClock))
         try:
             outcome = run_loop(LoopParts(log=log, **self.parts), progress)

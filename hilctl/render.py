@@ -1,0 +1,140 @@
+"""Rich renderables for people: run summaries, reports and comparisons. Builds, never prints
+(cli.py prints)."""
+
+from __future__ import annotations
+
+import numpy as np
+from rich.console import Group
+from rich.markup import escape
+from rich.table import Table
+from rich.text import Text
+
+from hilctl.report import METRICS, OBSERVER_METRICS, Comparison, RunReport
+
+# How each metric is shown: (short label, scale, unit, decimals).
+SHOWN = {
+    "rms_e": ("RMS e", 1e3, "mrad", 3),
+    "mean_abs_e": ("mean |e|", 1e3, "mrad", 3),
+    "rms_e_after": ("RMS e after", 1e3, "mrad", 3),
+    "mean_abs_e_after": ("mean |e| after", 1e3, "mrad", 3),
+    "max_abs_e": ("max |e|", 1e3, "mrad", 3),
+    "settling_time_5pct": ("settling ±5 %", 1.0, "s", 3),
+    "settling_time_band": ("settling band", 1.0, "s", 3),
+    "rms_tau": ("RMS τ", 1.0, "N·m", 2),
+    "peak_tau": ("peak |τ|", 1.0, "N·m", 2),
+    "tau_variation_per_s": ("τ variation", 1.0, "N·m/s", 1),
+    "time_at_limit_s": ("at τ limit", 1.0, "s", 3),
+    "rms_q_error": ("RMS q̂ − q", 1e3, "mrad", 4),
+    "rms_qd_error": ("RMS q̂̇ − q̇", 1.0, "rad/s", 4),
+    "rms_d_error": ("RMS d̂ − d", 1.0, "N·m", 3),
+    "rms_d_error_after": ("RMS d̂ − d after", 1.0, "N·m", 3),
+}
+COMPARED = ("mean_abs_e", "mean_abs_e_after", "max_abs_e", "settling_time_5pct", "rms_tau", "tau_variation_per_s")
+
+
+def short_joint(name: str) -> str:
+    return name.removesuffix("_joint")
+
+
+def fmt(value: float, metric: str) -> str:
+    _, scale, _, decimals = SHOWN[metric]
+    return "—" if not np.isfinite(value) else f"{value * scale:.{decimals}f}"
+
+
+def summary_table(result) -> Table:
+    """The per-joint table printed after `hilctl run`."""
+    s = result.summary
+    truth = "true" if result.with_truth else "measured"
+    table = Table(
+        title=f"{result.profile_name} · {result.controller} (observer {result.observer}) · "
+              f"{result.simulated_s:.2f} s in {result.wall_s:.2f} s wall",
+        title_justify="left",
+        caption=f"e = q_d − q ({truth} q); 'after' = t ≥ {result.transient_s:g} s",
+        caption_justify="left",
+    )
+    table.add_column("joint", no_wrap=True)
+    for header in ("RMS e\nmrad", "max |e|\nmrad", "mean |e|\nafter, mrad", "RMS τ\nN·m", "peak |τ|\nN·m"):
+        table.add_column(header, justify="right")
+    for i, name in enumerate(result.joint_names):
+        after = s.mean_e_after[i]
+        table.add_row(
+            f"{i + 1} {short_joint(name)}",
+            f"{s.rms_e[i] * 1e3:.3f}",
+            f"{s.max_e[i] * 1e3:.3f}",
+            "—" if np.isnan(after) else f"{after * 1e3:.3f}",
+            f"{s.rms_tau[i]:.2f}",
+            f"{s.peak_tau[i]:.2f}",
+        )
+    return table
+
+
+def _metric_table(title: str, joints: list[str], values: dict[str, np.ndarray], metrics) -> Table:
+    """Metrics as rows, joints as columns: fits a terminal for six joints."""
+    table = Table(title=title, title_justify="left")
+    table.add_column("metric", no_wrap=True)
+    table.add_column("unit")
+    for i, name in enumerate(joints):
+        table.add_column(f"{i + 1}\n{short_joint(name)}", justify="right")
+    for m in metrics:
+        label, _, unit, _ = SHOWN[m]
+        table.add_row(label, unit, *(fmt(v, m) for v in values[m]))
+    return table
+
+
+def report_view(r: RunReport) -> Group:
+    c = r.config
+    header = Table.grid(padding=(0, 2))
+    header.add_column(style="bold")
+    header.add_column()
+    rows = [
+        ("log", escape(r.path) + ("" if r.complete else "  [yellow](cut short: recovered)[/yellow]")),
+        ("profile", c.get("profile_name", "?")),
+        ("controller", f"{c.get('controller', '?')} (observer {c.get('observer', '?')})"),
+        ("plant", c.get("plant", "?")),
+        ("seed", c.get("seed", "?")),
+        ("duration", f"{c.get('duration_s', '?')} s at {c.get('rate_hz', '?')} Hz; {r.cycles} cycles logged"),
+        ("errors", f"e = q_d − {r.error_reference} ({'true' if r.error_reference == 'q_true' else 'measured'}"
+                   f" position); 'after' = t ≥ {r.transient_s:g} s; band ±{r.band_rad * 1e3:g} mrad"),
+        ("timing", "stepped simulation clock: no real-time figures" if c.get("plant") == "sim"
+                   else "no /hil/timing in this log"),
+    ]
+    for key, value in rows:
+        header.add_row(key, value)
+    parts = [header, _metric_table("tracking and torque", r.joint_names, r.metrics, METRICS)]
+    if r.observer is not None:
+        parts.append(_metric_table("observer estimation error (against ground truth)", r.joint_names,
+                                   r.observer, OBSERVER_METRICS))
+    events = Table(title="events", title_justify="left")
+    for col in ("t (s)", "kind", "reason", "detail"):
+        events.add_column(col)
+    for e in r.events:
+        style = "red" if e.get("kind") == "fault" else None
+        events.add_row(f"{e.get('t', 0.0):.3f}", *(escape(str(e.get(key, ""))) for key in ("kind", "reason", "detail")),
+                       style=style)
+    parts.append(events)
+    return Group(*parts)
+
+
+def comparison_view(comp: Comparison, metrics=COMPARED) -> Group:
+    """One table per metric: joints as rows, runs as columns, % improvement over the baseline."""
+    joints = comp.runs[0].joint_names
+    parts = [Text(f"baseline: {comp.baseline}; improvement = (baseline − run) / baseline, "
+                  "positive = better (lower)", style="dim")]
+    for m in metrics:
+        label, _, unit, _ = SHOWN[m]
+        table = Table(title=f"{label} ({unit}) — {METRICS[m].split(' [')[0]}", title_justify="left")
+        table.add_column("joint", no_wrap=True)
+        for lab in comp.labels:
+            table.add_column(lab, justify="right")
+            if lab != comp.baseline:
+                table.add_column("vs base", justify="right")
+        for i, name in enumerate(joints):
+            row = [f"{i + 1} {short_joint(name)}"]
+            for lab, run in zip(comp.labels, comp.runs, strict=True):
+                row.append(fmt(run.metrics[m][i], m))
+                if lab != comp.baseline:
+                    pct = comp.improvement[lab][m][i]
+                    row.append("—" if not np.isfinite(pct) else f"{pct:+.1f} %")
+            table.add_row(*row)
+        parts.append(table)
+    return Group(*parts)
