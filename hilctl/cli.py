@@ -36,8 +36,20 @@ def run(
         None, "--controller", "-c",
         help="Run only this strategy: nftsmc, e-nftsmc, e-e-nftsmc or ctc-pd (profile: controllers)."),
     seed: int | None = typer.Option(None, "--seed", help="Seed of the measurement noise (profile: seed)."),
+    emulate: bool = typer.Option(
+        False, "--emulate", help="CAN profiles: run the whole CAN path against an emulated arm on python-can's "
+                                 "in-process virtual bus instead of the hardware."),
+    interface: str | None = typer.Option(None, "--interface", help="CAN profiles: python-can interface "
+                                                                  "(profile: bus.interface), e.g. socketcan."),
+    channel: str | None = typer.Option(None, "--channel", help="CAN profiles: channel (profile: bus.channel), "
+                                                               "e.g. can0 or vcan0."),
+    yes: bool = typer.Option(False, "--yes", "-y", help="CAN profiles: consent to enabling torque without "
+                                                       "the interactive prompt (the preflight still runs)."),
 ) -> None:
-    """Run the profile's experiment: one run and one MCAP log (logs/) per strategy, then a summary."""
+    """Run the profile's experiment: one run and one MCAP log (logs/) per strategy, then a summary.
+
+    On a CAN profile hilctl first checks the bus load, then (on any bus but the in-process virtual
+    one) shows a preflight table and asks before enabling torque."""
     from hilctl.experiment import Experiment
     from hilctl.profile import load_profile
 
@@ -47,10 +59,12 @@ def run(
         "seed": (f"--seed {seed}", seed),
     }
     lp = load_profile(profile, set_ or [], options)
-    experiments = [Experiment(lp, name) for name in lp.profile.controllers]
+    experiments = [Experiment(lp, name, emulate, interface, channel) for name in lp.profile.controllers]
     signal.signal(signal.SIGTERM, _terminate)
     faulted, results = False, []
     for exp in experiments:
+        if exp.on_can:
+            _preflight(exp, yes)
         with _progress_bar() as bar:
             task = bar.add_task(f"{lp.source.stem} · {exp.controller}", total=exp.n_cycles, sim=0.0)
             result = exp.run(lambda k, task=task, dt=exp.dt: bar.update(task, completed=k, sim=k * dt))
@@ -95,10 +109,36 @@ def _progress_bar():
     )
 
 
+def _preflight(exp, yes: bool) -> None:
+    """Before torque: the bus, each joint's answer, position and faults; consent off the virtual bus."""
+    from hilctl.render import preflight_table
+
+    try:
+        session = exp.connect()
+        rows = session.preflight()
+    except BaseException:
+        exp.close()
+        raise
+    console.print(preflight_table(rows, session, exp.bus_load, exp.lp.profile))
+    bad = [r.joint for r in rows if not (r.answered and r.within_limits and r.fault is None)]
+    known = any(r.answered for r in rows)
+    if session.needs_consent:
+        if bad and known:
+            exp.close()
+            raise HilctlError(f"preflight failed for {', '.join(bad)}: not enabling torque")
+        if not yes and not typer.confirm("Enable torque and run the trajectory on this arm?", default=False):
+            exp.close()
+            raise HilctlError("no consent: torque not enabled (pass --yes to skip the prompt)")
+
+
 def _print_summary(result) -> None:
-    from hilctl.render import summary_table
+    from hilctl.render import summary_table, timing_table
 
     console.print(summary_table(result))
+    if result.outcome.timing is not None:
+        console.print(timing_table(result))
+    for note in result.notes:
+        console.print(f"[yellow]note: {note}[/yellow]", highlight=False)
     console.print(f"log: [bold]{result.log_path}[/bold] ({result.outcome.cycles} cycles)")
     if result.outcome.fault:
         err_console.print(f"[red]run stopped: {result.outcome.reason}[/red]", highlight=False)
@@ -205,6 +245,37 @@ def _show_comparison(datas, reports, baseline: str | None, json_out: str | None,
 
         runs = list(zip(comp.labels, datas, strict=True))
         _print_figures(compare_figures(runs, plot, reports[0].error_reference, reports[0].transient_s))
+
+
+@app.command()
+def emulate(
+    profile: str = typer.Option("canbus", "--profile", "-p", help="A CAN profile: its driver, IDs and arm."),
+    set_: list[str] | None = typer.Option(None, "--set", metavar="KEY=VALUE", help="Override any profile key."),
+    interface: str | None = typer.Option(None, "--interface", help="python-can interface (profile: bus.interface)."),
+    channel: str | None = typer.Option(None, "--channel", help="Channel (profile: bus.channel), e.g. vcan0."),
+) -> None:
+    """Serve an emulated arm on a bus: the device side of the profile's driver, backed by the simulated
+    arm, answering like the hardware (until Ctrl-C)."""
+    import time
+
+    from hilctl.canrun import serve
+
+    lp = load_profile_for_cli(profile, set_)
+    signal.signal(signal.SIGTERM, _terminate)
+    with serve(lp, interface, channel) as server:
+        console.print(f"emulating {lp.profile.driver.name} arm of profile {lp.source.stem} on "
+                      f"{server.interface}:{server.channel} — Ctrl-C to stop", highlight=False)
+        try:
+            while True:
+                time.sleep(0.2)
+        except KeyboardInterrupt:
+            console.print(f"stopped; handled {server.handled} frames, {server.errors} errors", highlight=False)
+
+
+def load_profile_for_cli(profile: str, set_: list[str] | None):
+    from hilctl.profile import load_profile
+
+    return load_profile(profile, set_ or [])
 
 
 @app.command()

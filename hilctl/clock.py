@@ -19,3 +19,77 @@ class SimClock:
 
     def wait_next(self) -> None:
         self.k += 1
+
+
+class RealTimeClock:
+    """Absolute deadlines at a fixed period: next = start + k·dt, never now + dt. A missed deadline
+    skips the lost periods and counts them instead of bursting to catch up. It sleeps until shortly
+    before a deadline, then spins the rest (never a busy loop for a whole period)."""
+
+    realtime = True
+
+    def __init__(self, dt: float, spin_s: float = 200e-6):
+        import time
+
+        self._time = time
+        self.dt, self.spin_s = dt, spin_s
+        self.k = 0
+        self.missed = 0  # periods skipped over the run
+        self.missed_now = 0  # periods skipped just before the current cycle
+        self.lateness = 0.0  # how late the current cycle started, s
+        self.t0 = 0.0
+
+    def start(self) -> None:
+        self.k, self.missed, self.missed_now, self.lateness = 0, 0, 0, 0.0
+        self.t0 = self._time.perf_counter()
+
+    def now(self) -> float:
+        """The cycle's scheduled time (the reference is sampled on the grid, not at the jittery wake-up)."""
+        return self.k * self.dt
+
+    def wait_next(self) -> None:
+        perf, dt = self._time.perf_counter, self.dt
+        self.k += 1
+        target = self.t0 + self.k * dt
+        now = perf()
+        self.missed_now = 0
+        if now > target + dt:  # a whole period or more lost: skip to the next deadline still ahead
+            skip = int((now - target) / dt)
+            self.k += skip
+            self.missed += skip
+            self.missed_now = skip
+            target = self.t0 + self.k * dt
+        remaining = target - perf() - self.spin_s
+        if remaining > 0:
+            self._time.sleep(remaining)
+        while perf() < target:
+            pass
+        self.lateness = perf() - target
+
+
+def tune_for_realtime(priority: int, cpu: int | None) -> list[str]:
+    """SCHED_FIFO at a modest priority and CPU affinity where permitted; what could not be done, in
+    words (an unprivileged user gets a working loop with more jitter, not an error)."""
+    import os
+
+    notes = []
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+        except (AttributeError, OSError) as exc:
+            notes.append(f"CPU affinity to core {cpu} not set ({exc.strerror if hasattr(exc, 'strerror') else exc})")
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (AttributeError, OSError) as exc:
+            notes.append(f"SCHED_FIFO not set ({getattr(exc, 'strerror', None) or exc}); running with normal priority")
+    return notes
+
+
+def untune() -> None:
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import gc
 import platform
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -17,17 +18,18 @@ import yaml
 import hilctl
 from hilctl import controllers as ctl
 from hilctl import observers as obs
-from hilctl.clock import SimClock
+from hilctl.canrun import CanSession, bus_load, make_driver
+from hilctl.clock import RealTimeClock, SimClock, tune_for_realtime, untune
 from hilctl.disturbance import Disturbance
 from hilctl.errors import ProfileError
-from hilctl.log import RunLog
+from hilctl.log import FRAMES_TOPIC, TIMING_TOPIC, RunLog
 from hilctl.loop import LoopOutcome, LoopParts, run_loop
 from hilctl.model import Robot, build_robot, load_urdf, urdf_path
 from hilctl.plants.sim import SimPlant
 from hilctl.profile import LoadedProfile, Profile
 from hilctl.safety import Shaper, Supervisor
 from hilctl.stats import JointSummary, RunStats
-from hilctl.trajectory import Sine
+from hilctl.trajectory import BlendFromPose, Sine
 
 
 def per_joint(lp: LoadedProfile, key: str, n: int) -> np.ndarray:
@@ -129,6 +131,8 @@ class RunResult:
     transient_s: float
     wall_s: float
     simulated_s: float
+    replies: object = None  # CAN runs: hilctl.plants.can.ReplyCounts
+    notes: list[str] = field(default_factory=list)  # what real-time tuning could not do
 
 
 def log_path_for(log_dir: Path, profile_name: str, controller: str, now: datetime) -> Path:
@@ -166,11 +170,16 @@ def run_metadata(lp: LoadedProfile, controller: str, observer: str, robot: Robot
 
 
 class Experiment:
-    """One run of one strategy, built and checked from the profile before anything starts."""
+    """One run of one strategy, built and checked from the profile before anything starts.
 
-    def __init__(self, lp: LoadedProfile, controller: str):
+    A CAN run opens its bus (or its emulated arm) in connect(), so that the CLI can show the
+    preflight and ask for consent before run() enables torque."""
+
+    def __init__(self, lp: LoadedProfile, controller: str, emulate: bool = False,
+                 interface: str | None = None, channel: str | None = None):
         p = lp.profile
         self.lp, self.controller = lp, controller
+        self.emulate, self.interface, self.channel = emulate, interface, channel
         self.dt = 1.0 / p.rate_hz
         self.n_cycles = max(1, round(p.duration_s * p.rate_hz))
         self.robot = robot = load_robot(lp)
@@ -178,32 +187,82 @@ class Experiment:
         self.observer_kind = p.observer_for(controller)
         self.tau_max = tau_max = (limits.tau_max if p.safety.torque_limit is None
                                   else per_joint(lp, "safety.torque_limit", n))
-        self.plant = make_plant(lp, robot, self.dt)
         self.stats = RunStats(n, p.transient_s)
+        trajectory = make_trajectory(lp, n)
+        if p.trajectory.blend_s > 0:
+            trajectory = BlendFromPose(trajectory, p.trajectory.blend_s)
+        self.on_can = p.plant.kind == "can"
+        self.session = None
+        if self.on_can:
+            self.host = make_driver(lp, n)
+            self.bus_load = bus_load(lp, self.host)
+            self.plant = None
+            clock = RealTimeClock(self.dt)
+        else:
+            self.plant = make_plant(lp, robot, self.dt)
+            clock = SimClock(self.dt)
         self.parts = dict(
-            plant=self.plant,
             observer=make_observer(self.observer_kind, p, robot, self.dt),
             controller=make_controller(controller, lp, robot),
             shaper=Shaper(tau_max, limits.q_min, limits.q_max, limits.v_max, self.dt, p.safety.torque_rate_limit),
             supervisor=Supervisor(limits.q_min, limits.q_max, limits.v_max, p.safety.position_margin,
-                                  p.safety.velocity_margin, p.safety.max_tracking_error),
-            trajectory=make_trajectory(lp, n),
-            clock=SimClock(self.dt),
+                                  p.safety.velocity_margin, p.safety.max_tracking_error,
+                                  p.safety.max_stale_cycles, p.safety.max_consecutive_overruns),
+            trajectory=trajectory,
+            clock=clock,
             stats=self.stats,
             inertia_times=obs.NominalDynamics(robot.nominal).inertia_times,
             n_cycles=self.n_cycles,
         )
 
+    def connect(self) -> CanSession:
+        """Open the bus (and start the emulated arm); nothing is enabled yet."""
+        if self.session is None:
+            self.session = CanSession(self.lp, self.robot, self.host, self.emulate, self.interface, self.channel,
+                                      lambda dt: make_plant(self.lp, self.robot, dt))
+            self.plant = self.session.plant
+        return self.session
+
+    def close(self) -> None:
+        if self.session is not None:
+            self.session.close()
+
     def run(self, progress: Callable[[int], None] | None = None) -> RunResult:
         lp, p = self.lp, self.lp.profile
+        if self.on_can:
+            self.connect()
         path = log_path_for(Path(p.log.dir), lp.source.stem, self.controller, datetime.now(timezone.utc))
         started = time.perf_counter()
         metadata = run_metadata(lp, self.controller, self.observer_kind, self.robot, self.tau_max)
-        log = RunLog(path, self.robot.n, self.plant.has_truth, metadata,
-                     lossless=isinstance(self.parts["clock"], SimClock))
+        if self.on_can:
+            metadata |= {"bus": f"{self.session.interface}:{self.session.channel}", "driver": p.driver.name,
+                         "bus_load": f"{self.bus_load:.3f}", "emulated": str(self.emulate).lower()}
+        log = RunLog(path, self.robot.n, self.plant.has_truth, metadata, lossless=not self.on_can,
+                     extra_topics=(TIMING_TOPIC, FRAMES_TOPIC) if self.on_can else ())
+        notes: list[str] = []
         try:
-            outcome = run_loop(LoopParts(log=log, **self.parts), progress)
+            if self.on_can:
+                self.session.transport.sink = lambda t, d, m: log.record(FRAMES_TOPIC, t, frame_record(t, d, m))
+                notes = tune_for_realtime(p.realtime.priority, p.realtime.cpu)
+                for note in notes:
+                    log.event(0.0, "info", "real-time", note)
+                if p.realtime.gc_freeze:
+                    gc.collect()
+                    gc.freeze()
+                    gc.disable()
+            outcome = run_loop(LoopParts(log=log, plant=self.plant, **self.parts), progress)
         finally:
+            if self.on_can:
+                gc.enable()
+                gc.unfreeze()
+                untune()
+                counts = self.session.transport.counts
+                log.event(self.n_cycles * self.dt, "info", "replies",
+                          f"expected {counts.expected}, missing {counts.missing}, late {counts.late}, "
+                          f"malformed {counts.malformed}, foreign {counts.foreign}, "
+                          f"send retries {counts.send_retries}")
+                self.session.transport.sink = None
+                self.close()
             log.close()
         return RunResult(
             profile_name=lp.source.stem,
@@ -217,4 +276,11 @@ class Experiment:
             transient_s=p.transient_s,
             wall_s=time.perf_counter() - started,
             simulated_s=outcome.cycles * self.dt,
+            replies=None if not self.on_can else self.session.transport.counts,
+            notes=notes,
         )
+
+
+def frame_record(t: float, direction: str, msg) -> dict:
+    return {"t": t, "dir": direction, "id": msg.arbitration_id, "extended": msg.is_extended_id,
+            "dlc": msg.dlc, "data": bytes(msg.data).hex()}

@@ -15,7 +15,7 @@ import queue
 import struct
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +66,31 @@ EVENT_SCHEMA = _schema(
 )
 
 
+TIMING_TOPIC, FRAMES_TOPIC = "/hil/timing", "/can/frames"
+_TIMING_FIELDS = {
+    "k": ("integer", "cycle index"),
+    "t": ("number", "scheduled time of the cycle since start [s]"),
+    "lateness": ("number", "how late the cycle started after its deadline [s]"),
+    "read": ("number", "time in the plant exchange (send commands, collect replies) [s]"),
+    "observe": ("number", "time in the observer [s]"),
+    "control": ("number", "time in the controller [s]"),
+    "shape": ("number", "time in supervision and command shaping [s]"),
+    "write": ("number", "time handing the cycle to the log writer [s]"),
+    "missed": ("integer", "periods skipped before this cycle because a deadline was missed"),
+}
+TIMING_SCHEMA = _schema("hilctl.Timing", "Real-time loop timing of one control cycle.", {
+    name: {"type": kind, "description": desc} for name, (kind, desc) in _TIMING_FIELDS.items()})
+FRAME_SCHEMA = _schema("hilctl.CanFrame", "One raw CAN frame, as sent or received.", {
+    "t": {"type": "number", "description": "time since start of the run [s]"},
+    "dir": {"type": "string", "enum": ["tx", "rx"], "description": "tx: sent by hilctl; rx: received"},
+    "id": {"type": "integer", "description": "arbitration ID"},
+    "extended": {"type": "boolean", "description": "29-bit ID"},
+    "dlc": {"type": "integer", "description": "data length code"},
+    "data": {"type": "string", "description": "data bytes, hex"},
+})
+EXTRA_CHANNELS = {TIMING_TOPIC: ("hilctl.Timing", TIMING_SCHEMA), FRAMES_TOPIC: ("hilctl.CanFrame", FRAME_SCHEMA)}
+
+
 def _reason(exc: BaseException) -> str:
     return exc.strerror if isinstance(exc, OSError) and exc.strerror else f"{type(exc).__name__}: {exc}"
 
@@ -74,7 +99,7 @@ class RunLog:
     """Context manager. Writes from a background thread so the control thread never blocks."""
 
     def __init__(self, path: Path, n_joints: int, with_truth: bool, metadata: dict[str, str],
-                 lossless: bool = False):
+                 lossless: bool = False, extra_topics: tuple[str, ...] = ()):
         # lossless: wait for the writer instead of dropping when it falls far behind. Right for a
         # stepped simulation, which has no deadline and can outrun the disk; wrong on hardware.
         self.lossless = lossless
@@ -102,6 +127,10 @@ class RunLog:
             self._cycle_ch = w.register_channel(CYCLE_TOPIC, "protobuf", schema, layout)
             schema = w.register_schema("hilctl.Event", "jsonschema", EVENT_SCHEMA)
             self._event_ch = w.register_channel(EVENT_TOPIC, "json", schema)
+            self._extra = {}  # topic -> [channel id, sequence]: timing and raw frames of CAN runs
+            for topic in extra_topics:
+                name, data = EXTRA_CHANNELS[topic]
+                self._extra[topic] = [w.register_channel(topic, "json", w.register_schema(name, "jsonschema", data)), 0]
             w.add_metadata(METADATA_NAME, dict(metadata))
         except OSError as exc:
             if hasattr(self, "_file"):
@@ -135,6 +164,13 @@ class RunLog:
             return
         self._queue.put((None, float(t), {"t": float(t), "kind": kind, "reason": str(reason), "detail": str(detail)}))
 
+    def record(self, topic: str, t: float, payload: dict) -> None:
+        """A message on one of the extra JSON topics (/hil/timing, /can/frames); never blocks."""
+        if self.failed is not None or self._closed:
+            self.dropped += 1
+            return
+        self._queue.put((topic, float(t), payload))
+
     def _add_event(self, ns: int, payload: dict) -> None:
         self._events += 1
         self._writer.add_message(self._event_ch, ns, orjson.dumps(payload), ns, self._events)
@@ -156,6 +192,11 @@ class RunLog:
                 ns = self.start_ns + round(t * 1e9) if math.isfinite(t) else self.start_ns
                 if k is None:
                     self._add_event(ns, payload)
+                    continue
+                if type(k) is str:
+                    channel = self._extra[k]
+                    channel[1] += 1
+                    w.add_message(channel[0], ns, orjson.dumps(payload), ns, channel[1] & 0xFFFFFFFF)
                     continue
                 w.add_message(self._cycle_ch, ns, encode(k, t, payload), ns, k & 0xFFFFFFFF)
                 self._written += 1
@@ -204,6 +245,8 @@ class LogData:
     fields: dict[str, np.ndarray]  # name -> (N, n_joints) float64, every array field in the log
     events: list[dict]  # each {"t", "kind", "reason", "detail"}
     complete: bool  # False when the file was cut short and recovered
+    timing: dict[str, np.ndarray] = field(default_factory=dict)  # /hil/timing field -> (M,) array
+    frames: int = 0  # /can/frames messages
 
     def has_truth(self) -> bool:
         return all(name in self.fields for name in TRUTH_FIELDS)
@@ -242,6 +285,8 @@ class _Collector:
     def __init__(self) -> None:
         self.metadata: dict[str, str] = {}
         self.events: list[dict] = []
+        self.timing: list[dict] = []
+        self.frames = 0
         self.schemas: dict[int, bytes] = {}
         self.topics: dict[int, str] = {}
         self.cycle_id: int | None = None
@@ -256,8 +301,14 @@ class _Collector:
         if isinstance(rec, tuple):  # a message from a chunk
             if rec[0] == self.cycle_id:
                 self.pending.append(rec[1])
-            elif self.topics.get(rec[0]) == EVENT_TOPIC:
-                self.events.append(orjson.loads(rec[1]))
+            else:
+                topic = self.topics.get(rec[0])
+                if topic == EVENT_TOPIC:
+                    self.events.append(orjson.loads(rec[1]))
+                elif topic == TIMING_TOPIC:
+                    self.timing.append(orjson.loads(rec[1]))
+                elif topic == FRAMES_TOPIC:
+                    self.frames += 1
         elif isinstance(rec, Chunk):
             cycle_id, pending = self.cycle_id, self.pending
             for r in _chunk_records(rec):
@@ -355,4 +406,5 @@ def read_log(path) -> LogData:
     if np.any(np.diff(k) < 0):  # written in order, so only a hand-made file gets here
         order = np.argsort(k, kind="stable")
         k, t, fields = k[order], t[order], {f: a[order] for f, a in fields.items()}
-    return LogData(path, c.metadata, k, t, fields, c.events, complete)
+    timing = {name: np.array([row.get(name, np.nan) for row in c.timing], float) for name in _TIMING_FIELDS}
+    return LogData(path, c.metadata, k, t, fields, c.events, complete, timing if c.timing else {}, c.frames)

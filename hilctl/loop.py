@@ -11,12 +11,14 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from hilctl.errors import LogError, SafetyFault
+from hilctl.log import TIMING_TOPIC
 
 
 @dataclass
@@ -40,6 +42,7 @@ class LoopOutcome:
     reason: str
     fault: bool
     interrupted: bool = False
+    timing: dict[str, float] | None = None  # real-time runs: lateness statistics (s), missed periods
 
 
 def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
@@ -53,21 +56,34 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
     k, t, done = 0, 0.0, 0
     # Stays so only if something unexpected (a bug) escapes the loop; the log still says so.
     reason, fault, interrupted = "aborted by an internal error", True, False
-    clock.start()
+    realtime = getattr(clock, "realtime", False)
+    perf = time.perf_counter
+    timing = Timing(parts.n_cycles) if realtime else None
     y = plant.start()
     obs.reset(y)
     shaper.reset()
+    if hasattr(traj, "start_from"):
+        traj.start_from(y)
     log.event(0.0, "start", "run started", f"{parts.n_cycles} cycles")
+    overruns = 0
+    clock.start()
     try:
-        for k in range(parts.n_cycles):
+        while (k := clock.k) < parts.n_cycles:
             t = clock.now()
+            t_read = perf()
             if k:
                 y = plant.exchange(tau)
+            t_obs = perf()
+            if k:
                 obs.update(y, tau)
+            t_ctrl = perf()
             q_d, qd_d, qdd_d = traj.sample(t)
             tau_c, e, s = ctrl.compute(q_d, qd_d, qdd_d, obs.q, obs.qd, obs.a)
+            t_shape = perf()
             sup.check(y, obs.qd, e)
+            sup.check_plant(plant)
             tau = shaper.shape(tau_c, y, obs.qd)
+            t_write = perf()
             row[0], row[1], row[2], row[3] = q_d, qd_d, qdd_d, y
             row[4], row[5], row[6], row[7] = obs.q, obs.qd, obs.a, parts.inertia_times(obs.q, obs.a)
             row[8], row[9], row[10], row[11] = e, s, tau_c, tau
@@ -78,9 +94,19 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
             else:
                 stats.add(t, e, tau)
             log.write_cycle(k, t, row)
-            done = k + 1
+            done += 1
             if log.failed is not None:
                 raise LogError(f"log writer failed: {log.failed}")
+            if timing is not None:
+                missed = clock.missed_now
+                phases = (t_obs - t_read, t_ctrl - t_obs, t_shape - t_ctrl, t_write - t_shape, perf() - t_write)
+                timing.add(k, clock.lateness, missed)
+                log.record(TIMING_TOPIC, t, {"k": k, "t": t, "lateness": clock.lateness, "read": phases[0],
+                                             "observe": phases[1], "control": phases[2], "shape": phases[3],
+                                             "write": phases[4], "missed": missed})
+                overruns = overruns + 1 if missed else 0
+                if overruns >= sup.max_consecutive_overruns:
+                    raise SafetyFault(f"{overruns} consecutive cycles missed their deadline")
             if progress is not None and k % progress_every == 0:
                 progress(k)
             clock.wait_next()
@@ -97,4 +123,26 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
         log.event(t, "stop", reason, f"{done} cycles")
     if progress is not None:
         progress(done)
-    return LoopOutcome(cycles=done, reason=reason, fault=fault, interrupted=interrupted)
+    return LoopOutcome(cycles=done, reason=reason, fault=fault, interrupted=interrupted,
+                       timing=None if timing is None else timing.summary(getattr(clock, "missed", 0)))
+
+
+class Timing:
+    """Per-cycle lateness, preallocated (no allocation on the control thread), summarised at the end."""
+
+    def __init__(self, n: int):
+        self.lateness = np.zeros(n)
+        self.count = 0
+
+    def add(self, k: int, lateness: float, missed: int) -> None:
+        if self.count < self.lateness.size:
+            self.lateness[self.count] = lateness
+            self.count += 1
+
+    def summary(self, missed: int) -> dict[str, float]:
+        x = self.lateness[: self.count]
+        if not x.size:
+            return {"cycles": 0, "missed": missed}
+        return {"cycles": int(x.size), "mean": float(x.mean()), "std": float(x.std()),
+                "p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
+                "max": float(x.max()), "missed": int(missed)}

@@ -15,7 +15,7 @@ import pinocchio as pin
 
 from hilctl.errors import ModelError
 
-BUILTIN_MODELS = ("ur5",)
+BUILTIN_MODELS = ("ur5", "arm6_dm")
 
 
 def urdf_path(name_or_path: str, relative_to: Path | None = None) -> Path:

@@ -46,7 +46,7 @@ class Friction(Section):
 
 
 class PlantConfig(Section):
-    kind: Literal["sim"] = "sim"
+    kind: Literal["sim", "can"] = "sim"  # can: the arm on the bus of `bus`, spoken to by `driver`
     substeps: Annotated[int, Field(ge=1, le=1000)] = 1
     uncertainty: Uncertainty = Uncertainty()
     friction: Friction = Friction()
@@ -54,6 +54,39 @@ class PlantConfig(Section):
     quantization: NonNegativeFloat = 0.0  # rad per encoder count, 0 = off
     q0: PerJoint = 0.0
     v0: PerJoint = 0.0
+
+
+class BusConfig(Section):
+    interface: str = "socketcan"  # any python-can interface: socketcan, virtual, pcan, slcan, …
+    channel: str = "can0"
+    bitrate: Annotated[int, Field(gt=0, le=8_000_000)] = 1_000_000
+    max_load: Annotated[float, Field(gt=0, le=1)] = 0.8  # leave room for SDO, heartbeat, retransmissions
+    reply_timeout_s: PositiveFloat | None = None  # None: half the control period
+
+
+class DriverConfig(Section):
+    name: str = "mit"  # a driver of the entry-point group hilctl.drivers
+    params: dict[str, Any] = {}  # the driver's own settings (IDs, ranges); the driver validates them
+
+
+class RealtimeConfig(Section):
+    priority: Annotated[int, Field(ge=0, le=99)] = 40  # SCHED_FIFO priority; 0 = don't ask
+    cpu: Annotated[int, Field(ge=0)] | None = None  # pin the loop to this core
+    gc_freeze: bool = True  # no garbage collection pauses inside the loop
+
+
+class EmulatorFaults(Section):
+    silent: dict[int, NonNegativeFloat] = {}  # joint (1-based) → stops replying from t (s)
+    motor_fault: dict[int, tuple[NonNegativeFloat, str]] = {}  # joint → [t, fault name]
+    late_from_s: NonNegativeFloat | None = None  # replies arrive late_s late from this time on
+    late_s: NonNegativeFloat = 0.0
+    die_at_s: NonNegativeFloat | None = None  # the emulated arm stops answering altogether
+
+
+class EmulatorConfig(Section):
+    physics_rate_hz: Annotated[float, Field(gt=0, le=20_000)] = 1000.0
+    watchdog_s: PositiveFloat = 0.1  # motors disable themselves when commands stop this long
+    faults: EmulatorFaults = EmulatorFaults()
 
 
 class DisturbanceConfig(Section):
@@ -68,6 +101,7 @@ class TrajectoryConfig(Section):
     omega: PerJoint = 1.0  # rad/s
     phase: PerJoint = 0.0  # rad
     offset: PerJoint = 0.0  # rad
+    blend_s: NonNegativeFloat = 0.0  # start from the measured pose and blend into the reference
 
 
 class EsoConfig(Section):
@@ -127,6 +161,8 @@ class SafetyConfig(Section):
     position_margin: NonNegativeFloat = 0.05  # rad past a URDF limit before a fault
     velocity_margin: NonNegativeFloat = 0.5  # rad/s over a URDF limit before a fault
     max_tracking_error: PositiveFloat | None = None  # rad; None = not supervised
+    max_stale_cycles: Annotated[int, Field(ge=1)] = 3  # cycles without a joint's reply before a fault
+    max_consecutive_overruns: Annotated[int, Field(ge=1)] = 10  # missed deadlines in a row before a fault
 
 
 class LogConfig(Section):
@@ -148,6 +184,10 @@ class Profile(Section):
     controller: ControllerConfig = ControllerConfig()
     safety: SafetyConfig = SafetyConfig()
     log: LogConfig = LogConfig()
+    bus: BusConfig = BusConfig()
+    driver: DriverConfig = DriverConfig()
+    realtime: RealtimeConfig = RealtimeConfig()
+    emulator: EmulatorConfig = EmulatorConfig()
 
     def observer_for(self, controller: str) -> str:
         return PRESETS[controller].observer if self.observer.kind == "auto" else self.observer.kind

@@ -138,3 +138,34 @@ def comparison_view(comp: Comparison, metrics=COMPARED) -> Group:
             table.add_row(*row)
         parts.append(table)
     return Group(*parts)
+
+
+def preflight_table(rows, session, load: float, profile) -> Table:
+    """What the arm says before torque is enabled, one row per joint."""
+    where = f"{session.interface}:{session.channel}" + (" (emulated arm)" if session.emulated else "")
+    table = Table(title=f"preflight · {where} · bus load {load:.0%} at {profile.rate_hz:g} Hz "
+                        f"(≤ {profile.bus.max_load:.0%} allowed)", title_justify="left")
+    for col in ("joint", "answers", "q (rad)", "within limits", "fault"):
+        table.add_column(col)
+    for i, r in enumerate(rows):
+        table.add_row(f"{i + 1} {short_joint(r.joint)}", "yes" if r.answered else "[red]no[/red]",
+                      "—" if not r.answered else f"{r.q:+.4f}",
+                      "yes" if r.within_limits else "[red]no[/red]", escape(r.fault or "none"))
+    return table
+
+
+def timing_table(result) -> Table:
+    """Lateness of the real-time loop and what came back over the bus."""
+    t = result.outcome.timing
+    table = Table(title="real-time loop", title_justify="left", show_header=False)
+    table.add_column("what", style="bold")
+    table.add_column("value")
+    if t.get("cycles"):
+        table.add_row("lateness", f"mean {t['mean'] * 1e6:.0f} µs, std {t['std'] * 1e6:.0f}, p50 {t['p50'] * 1e6:.0f}, "
+                                  f"p99 {t['p99'] * 1e6:.0f}, max {t['max'] * 1e6:.0f} µs")
+    table.add_row("missed periods", str(t.get("missed", 0)))
+    c = result.replies
+    if c is not None:
+        table.add_row("replies", f"{c.success_rate:.2%} of {c.expected} ({c.missing} missing, {c.late} late, "
+                                 f"{c.malformed} malformed)")
+    return table

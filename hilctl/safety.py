@@ -41,11 +41,25 @@ class Supervisor:
     limit plus a margin, or (if set) farther than max_tracking_error from the reference."""
 
     def __init__(self, q_min, q_max, v_max, position_margin: float, velocity_margin: float,
-                 max_tracking_error: float | None):
+                 max_tracking_error: float | None, max_stale_cycles: int = 3,
+                 max_consecutive_overruns: int = 10):
         self.q_lo = np.asarray(q_min, float) - position_margin
         self.q_hi = np.asarray(q_max, float) + position_margin
         self.v_hi = np.asarray(v_max, float) + velocity_margin
         self.max_error = max_tracking_error
+        self.max_stale_cycles = max_stale_cycles
+        self.max_consecutive_overruns = max_consecutive_overruns
+
+    def check_plant(self, plant) -> None:
+        """Feedback health of a plant on a bus: a motor's fault flag, or a joint silent for too long."""
+        faults = getattr(plant, "faults", None)
+        if faults:
+            j, text = min(faults.items())
+            raise SafetyFault(f"joint {j + 1} reports a motor fault: {text}")
+        stale = getattr(plant, "stale_cycles", None)
+        if stale is not None and stale.size and stale.max() >= self.max_stale_cycles:
+            j = int(np.argmax(stale))
+            raise SafetyFault(f"no feedback from joint {j + 1} for {int(stale[j])} cycles")
 
     def check(self, q: np.ndarray, qd: np.ndarray, e: np.ndarray) -> None:
         if np.any((q < self.q_lo) | (q > self.q_hi)):

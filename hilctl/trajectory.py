@@ -21,3 +21,28 @@ class Sine:
         qd = self.amplitude * self.omega * cos
         qdd = -self.amplitude * self.omega**2 * sin
         return q, qd, qdd
+
+
+class BlendFromPose:
+    """Starts at the measured pose and blends into `inner` over `blend_s` with a quintic
+    s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ (zero velocity and acceleration at both ends of the blend):
+    q_d = q0 + s·(q_inner − q0). The loop calls start_from(q0) once it has measured the pose."""
+
+    def __init__(self, inner, blend_s: float):
+        self.inner, self.blend_s = inner, blend_s
+        self.q0: np.ndarray | None = None
+
+    def start_from(self, q0: np.ndarray) -> None:
+        self.q0 = np.array(q0, dtype=float)
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        q, qd, qdd = self.inner.sample(t)
+        if self.q0 is None or t >= self.blend_s:
+            return q, qd, qdd
+        T = self.blend_s
+        x = max(t, 0.0) / T
+        s = x**3 * (10 - 15 * x + 6 * x * x)
+        ds = 30 * x * x * (1 - x) ** 2 / T
+        dds = 60 * x * (1 - x) * (1 - 2 * x) / T**2
+        gap = q - self.q0
+        return self.q0 + s * gap, ds * gap + s * qd, dds * gap + 2 * ds * qd + s * qdd

@@ -1,0 +1,262 @@
+"""The arm on a CAN bus: a driver (pure codec) and a transport (python-can I/O).
+
+One batched exchange per cycle: send every command, then collect the expected replies until a
+deadline. A missing, late or malformed reply is counted and typed, never a silent stale value: the
+plant returns the last good value for such a joint and says so, and supervision decides when too
+many cycles without fresh feedback make a fault.
+"""
+
+from __future__ import annotations
+
+import errno
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import can
+import numpy as np
+
+from hilctl.driver import DecodeError, Driver, JointState
+from hilctl.errors import HilctlError
+
+FrameSink = Callable[[float, str, can.Message], None]  # (t, "tx"/"rx", frame)
+
+# ENOBUFS (a full qdisc) comes back at once whatever the send timeout: retry a few times, briefly.
+SEND_RETRIES = 5
+SEND_BACKOFF_S = 50e-6
+
+
+class BusError(HilctlError):
+    """The CAN interface cannot be opened or refuses to send."""
+
+
+@dataclass
+class ReplyCounts:
+    """Per-run counts of what went wrong with replies, by type."""
+
+    missing: int = 0  # expected but not there by the deadline
+    late: int = 0  # a second reply for a joint in one cycle (the previous cycle's, arriving late)
+    malformed: int = 0  # from the arm's IDs but undecodable
+    foreign: int = 0  # frames that are not this arm's replies
+    send_retries: int = 0  # ENOBUFS / buffer-full back-offs
+    received: int = 0
+    expected: int = 0
+
+    @property
+    def success_rate(self) -> float:
+        return (self.expected - self.missing) / self.expected if self.expected else 1.0
+
+
+def open_bus(interface: str, channel: str, bitrate: int, filters: list[dict] | None = None) -> can.BusABC:
+    kwargs = {"interface": interface, "channel": channel, "can_filters": filters, "ignore_config": True}
+    if interface not in ("socketcan", "virtual"):  # socketcan's bitrate is set with `ip link`
+        kwargs["bitrate"] = bitrate
+    try:
+        return can.Bus(**kwargs)
+    except (OSError, can.CanError, ValueError, ImportError) as exc:
+        hint = ""
+        if isinstance(exc, OSError) and exc.errno == errno.EAFNOSUPPORT:
+            hint = " (this kernel has no CAN support: use --emulate, or the virtual interface)"
+        elif isinstance(exc, OSError) and exc.errno == errno.ENODEV:
+            hint = f" (no interface {channel}: see the README's bring-up section)"
+        raise BusError(f"cannot open CAN bus {interface}:{channel}: {exc}{hint}") from None
+
+
+class CanTransport:
+    """python-can I/O for one bus: a reader thread (Notifier) feeding a queue, sends with bounded
+    back-off, and the batched collect the loop and the drivers use."""
+
+    def __init__(self, bus: can.BusABC, sink: FrameSink | None = None, t0: float | None = None):
+        self.bus, self.sink = bus, sink
+        self.t0 = time.monotonic() if t0 is None else t0
+        self.counts = ReplyCounts()
+        self._rx: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
+        self._network = None
+        self._listeners = [self._on_frame]
+        self.notifier = can.Notifier(bus, [_SafeListener(self._listeners)], timeout=0.05)
+        self._closed = False
+
+    def _on_frame(self, msg: can.Message) -> None:
+        self._rx.put(msg)
+
+    def now(self) -> float:
+        return time.monotonic() - self.t0
+
+    def send(self, frames: list[can.Message]) -> None:
+        for msg in frames:
+            for attempt in range(SEND_RETRIES + 1):
+                try:
+                    self.bus.send(msg, timeout=0.001)
+                    break
+                except can.CanError as exc:
+                    if attempt == SEND_RETRIES:
+                        raise BusError(f"CAN send failed after {SEND_RETRIES} retries: {exc}") from None
+                    self.counts.send_retries += 1
+                    time.sleep(SEND_BACKOFF_S * 2**attempt)
+            if self.sink is not None:
+                self.sink(self.now(), "tx", msg)
+
+    def collect(self, driver: Driver, expected: int, timeout_s: float) -> dict[int, JointState]:
+        """Replies until `expected` joints have answered or the deadline passes (whichever first)."""
+        deadline = time.monotonic() + timeout_s
+        states: dict[int, JointState] = {}
+        counts = self.counts
+        while len(states) < expected:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            try:
+                msg = self._rx.get(timeout=remaining)
+            except queue.Empty:
+                break
+            if self.sink is not None:
+                self.sink(self.now(), "rx", msg)
+            try:
+                decoded = driver.decode(msg)
+            except DecodeError:
+                counts.malformed += 1
+                continue
+            if decoded is None:
+                counts.foreign += 1
+                continue
+            joint, state = decoded
+            if joint in states:
+                counts.late += 1
+            states[joint] = state
+            counts.received += 1
+        return states
+
+    def drain(self) -> None:
+        """Drop what is queued (e.g. replies to bring-up frames) so a cycle starts clean."""
+        while True:
+            try:
+                msg = self._rx.get_nowait()
+            except queue.Empty:
+                return
+            if self.sink is not None:
+                self.sink(self.now(), "rx", msg)
+
+    def canopen_network(self):
+        """A canopen Network on this bus, sharing this transport's reader thread (one Notifier per bus)."""
+        if self._network is None:
+            import canopen
+
+            network = canopen.Network(self.bus)
+            network.notifier = self.notifier
+            self._listeners.extend(network.listeners)
+            self._network = network
+        return self._network
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self.notifier.stop(timeout=1.0)
+        self.bus.shutdown()
+
+
+class _SafeListener(can.Listener):
+    """Calls each listener in turn; an exception in one never kills python-can's reader thread."""
+
+    def __init__(self, listeners: list):
+        self.listeners = listeners
+        self.errors = 0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        for listener in list(self.listeners):
+            try:
+                if isinstance(listener, can.Listener):
+                    listener.on_message_received(msg)
+                else:
+                    listener(msg)
+            except Exception:  # noqa: BLE001 - counted; reception must go on
+                self.errors += 1
+
+    def on_error(self, exc: Exception) -> None:
+        self.errors += 1
+
+
+class CanPlant:
+    """The physical (or emulated) arm behind a driver, for the loop: start, exchange, stop."""
+
+    has_truth = False
+
+    def __init__(self, driver: Driver, transport: CanTransport, reply_timeout_s: float):
+        self.driver, self.transport = driver, transport
+        self.reply_timeout_s = reply_timeout_s
+        self.n = driver.n
+        self.q = np.full(self.n, np.nan)
+        self.fresh = np.zeros(self.n, bool)
+        self.stale_cycles = np.zeros(self.n, int)
+        self.faults: dict[int, str] = {}
+        self.started = False
+        self._stopped = False
+        self._lock = threading.Lock()
+
+    def _absorb(self, states: dict[int, JointState]) -> None:
+        self.fresh[:] = False
+        self.faults = {}
+        for joint, state in states.items():
+            self.q[joint] = state.q
+            self.fresh[joint] = True
+            if state.fault:
+                self.faults[joint] = state.fault
+        self.stale_cycles[self.fresh] = 0
+        self.stale_cycles[~self.fresh] += 1
+
+    def start(self) -> np.ndarray:
+        """Enable torque (zero command) and return the measured pose; the loop starts from it."""
+        states = self.driver.bring_up(self.transport)
+        self.started = True
+        self._absorb(states)
+        self.transport.drain()
+        return self.q.copy()
+
+    def exchange(self, tau: np.ndarray) -> np.ndarray:
+        cycle = self.driver.cycle(tau)
+        self.transport.send(cycle.frames)
+        states = self.transport.collect(self.driver, cycle.expected, self.reply_timeout_s)
+        self.transport.counts.expected += cycle.expected
+        self.transport.counts.missing += cycle.expected - len(states)
+        self._absorb(states)
+        return self.q.copy()
+
+    def stop(self) -> None:
+        """Zero torque, then disable: on a fault, at the end, on Ctrl-C. Idempotent, never raises."""
+        with self._lock:
+            if self._stopped:
+                return
+            self._stopped = True
+        if self.started:
+            try:
+                self.driver.shut_down(self.transport)
+            except Exception:  # noqa: BLE001 - shut_down must not raise; the motors' watchdogs remain
+                pass
+
+
+# --- bus capacity ----------------------------------------------------------------------------------
+
+def frame_bits(data_bytes: int, extended: bool = False, worst_case: bool = True) -> int:
+    """Bits of one classic CAN data frame on the wire, with the 3-bit intermission; worst-case stuffing
+    adds a bit for every 4 of the stuffable ones (SOF to CRC)."""
+    base = (64 if extended else 44) + 8 * data_bytes + 3
+    stuffable = (54 if extended else 34) + 8 * data_bytes
+    return base + ((stuffable - 1) // 4 if worst_case else 0)
+
+
+def max_rate_hz(bits_per_cycle: int, bitrate: int, max_load: float) -> float:
+    return max_load * bitrate / bits_per_cycle
+
+
+def check_bus_load(bits_per_cycle: int, bitrate: int, rate_hz: float, max_load: float, where: str) -> float:
+    """The bus load of a profile (0..1); refuses a rate the bus cannot carry, saying what would fit."""
+    load = bits_per_cycle * rate_hz / bitrate
+    if load > max_load:
+        fit = max_rate_hz(bits_per_cycle, bitrate, max_load)
+        raise HilctlError(
+            f"{where}: {rate_hz:g} Hz needs {load:.0%} of a {bitrate / 1e6:g} Mbit/s bus ({bits_per_cycle} bits a "
+            f"cycle, worst-case stuffing) over the {max_load:.0%} allowed; at most {fit:.0f} Hz fits — lower "
+            f"rate_hz, raise the bitrate, or split the joints over two buses / use CAN FD")
+    return load

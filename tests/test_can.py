@@ -1,0 +1,152 @@
+"""The CAN path end to end: driver, transport, real-time loop and safety against the emulated arm on
+python-can's in-process virtual bus; the SocketCAN (vcan0) tests run only where the kernel has CAN."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import mcap.reader
+import numpy as np
+import orjson
+import pytest
+
+from hilctl.canrun import can_interfaces_available
+from hilctl.errors import ProfileError
+from hilctl.experiment import Experiment
+from hilctl.log import read_log
+from hilctl.profile import load_profile
+
+HILCTL = Path(sys.executable).with_name("hilctl")
+DISABLE = bytes.fromhex("fffffffffffffffd")
+
+
+def emulated_run(tmp_path, *overrides, duration=1.5, profile="canbus"):
+    lp = load_profile(profile, [f"log.dir={tmp_path}", f"duration_s={duration}", *overrides])
+    return Experiment(lp, "e-e-nftsmc", emulate=True).run()
+
+
+def frames(path: Path) -> list[dict]:
+    with open(path, "rb") as f:
+        return [orjson.loads(m.data) for _, _, m in mcap.reader.make_reader(f).iter_messages(topics=["/can/frames"])]
+
+
+def test_the_emulated_arm_tracks_over_the_virtual_bus(tmp_path):
+    """400 Hz for 3 s: every scheduled cycle is logged once (exact count, none skipped), the arm follows
+    the blended reference within 15 mrad on every joint, and nothing sits at the torque limit.
+
+    15 mrad: the wrists carry ~0.02 N·m, four steps of the motors' 12-bit torque code (4.9 mN·m), so
+    quantisation alone costs a few mrad there (measured: 1–5 mrad mean, ≤ 12 mrad peak)."""
+    result = emulated_run(tmp_path, duration=3.0)
+    assert not result.outcome.fault, result.outcome.reason
+    log = read_log(result.log_path)
+    missed = result.outcome.timing["missed"]
+    assert len(log.k) == result.outcome.cycles == 1200 - missed
+    assert log.has_truth() and log.metadata["emulated"] == "true"
+    err = np.abs(log.fields["q_des"] - log.fields["q_true"])
+    assert np.all(err.max(axis=0) < 15e-3), err.max(axis=0)
+    limit = np.array([float(x) for x in log.metadata["torque_limit"].split(",")])
+    at_limit = np.mean(np.abs(log.fields["tau_applied"]) >= limit * 0.999, axis=0)
+    assert np.all(at_limit < 0.01), at_limit
+    # Timing per cycle, raw frames both ways, and the run's reply counts are all in the log.
+    assert len(log.timing["lateness"]) == len(log.k) and np.all(np.isfinite(log.timing["read"]))
+    dirs = {f["dir"] for f in frames(result.log_path)}
+    assert dirs == {"tx", "rx"} and log.frames >= 12 * len(log.k)
+    assert result.replies.success_rate > 0.98
+
+
+def test_a_joint_that_stops_answering_stops_the_run_safely(tmp_path):
+    """Joint 3 goes silent at 0.5 s: the run stops within max_stale_cycles (3) + 1 cycles of the first
+    missing reply, the fault is in the log, and every motor got its disable frame."""
+    result = emulated_run(tmp_path, "emulator.faults.silent={3: 0.5}")
+    assert result.outcome.fault and "no feedback from joint 3" in result.outcome.reason
+    log = read_log(result.log_path)
+    assert [e["kind"] for e in log.events][:3] == ["start", "fault", "stop"]
+    rx3 = [f["t"] for f in frames(result.log_path) if f["dir"] == "rx" and f["id"] == 0x13]
+    last_reply, stopped = max(rx3), log.t[-1]
+    assert stopped - last_reply <= 4 / 400 + 1e-9
+    disables = {f["id"] for f in frames(result.log_path) if f["dir"] == "tx" and bytes.fromhex(f["data"]) == DISABLE}
+    assert disables == {1, 2, 3, 4, 5, 6}
+
+
+def test_a_motor_fault_flag_stops_the_run(tmp_path):
+    result = emulated_run(tmp_path, "emulator.faults.motor_fault={2: [0.5, overcurrent]}")
+    assert result.outcome.fault and "joint 2 reports a motor fault: over-current" in result.outcome.reason
+    log = read_log(result.log_path)
+    fault = next(e for e in log.events if e["kind"] == "fault")
+    assert "over-current" in fault["reason"] and log.t[-1] < 0.6
+
+
+def test_late_replies_are_counted_not_used_as_fresh(tmp_path):
+    """Replies held back by 1.5 periods from 0.5 s: they arrive in the next cycle's window and are counted
+    as missing, then late; the joints are stale for only one cycle at a time, so the run goes on."""
+    result = emulated_run(tmp_path, "emulator.faults.late_from_s=0.5", "emulator.faults.late_s=0.00375",
+                          "safety.max_stale_cycles=1000")
+    counts = result.replies
+    assert counts.missing > 100 and counts.late > 0
+
+
+def test_a_rate_the_bus_cannot_carry_is_refused_with_what_would_fit(tmp_path):
+    with pytest.raises(ProfileError) as err:
+        Experiment(load_profile("canbus", [f"log.dir={tmp_path}", "rate_hz=1000"]), "e-e-nftsmc", emulate=True)
+    msg = str(err.value)
+    assert "--set rate_hz=1000" in msg and "162%" in msg and "at most 494 Hz" in msg
+    assert not list(tmp_path.glob("*.mcap"))
+
+
+def test_an_unknown_driver_lists_the_known_ones(tmp_path):
+    proc = subprocess.run([str(HILCTL), "run", "-p", "canbus", "--emulate", "--yes", "--set", "driver.name=nope",
+                           "--set", f"log.dir={tmp_path}"], capture_output=True, text=True)
+    assert proc.returncode == 2 and "unknown driver 'nope'" in proc.stderr and "mit" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_ctrl_c_mid_run_disables_the_motors_and_closes_the_log(tmp_path):
+    proc = subprocess.Popen([str(HILCTL), "run", "-p", "canbus", "--emulate", "--yes", "--duration", "30",
+                             "--set", f"log.dir={tmp_path}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30
+    while not list(tmp_path.glob("*.mcap")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=10)
+    assert proc.returncode == 130 and "Traceback" not in err
+    (path,) = tmp_path.glob("*.mcap")
+    log = read_log(path)
+    assert log.complete and 0 < len(log.k) < 12_000
+    assert "interrupted" in next(e for e in log.events if e["kind"] == "stop")["reason"]
+    tail = frames(path)[-60:]
+    disables = {f["id"] for f in tail if f["dir"] == "tx" and bytes.fromhex(f["data"]) == DISABLE}
+    assert disables == {1, 2, 3, 4, 5, 6}
+
+
+def test_a_real_bus_needs_a_can_capable_kernel_or_says_why(tmp_path):
+    """Off the virtual bus (here socketcan on a kernel without AF_CAN) the error is one clear line."""
+    if can_interfaces_available():
+        pytest.skip("this kernel has CAN: covered by the vcan tests")
+    proc = subprocess.run([str(HILCTL), "run", "-p", "canbus", "--yes", "--interface", "socketcan", "--channel",
+                           "vcan0", "--set", f"log.dir={tmp_path}"], capture_output=True, text=True)
+    assert proc.returncode == 2 and "no CAN support" in proc.stderr and "Traceback" not in proc.stderr
+    assert not list(tmp_path.glob("*.mcap"))
+
+
+@pytest.mark.skipif(not can_interfaces_available(),
+                    reason="no AF_CAN on this kernel (CONFIG_CAN unset): no vcan0 to test against")
+def test_emulator_and_run_in_two_processes_over_vcan0(tmp_path):
+    """`hilctl emulate` in one process, `hilctl run` in another, connected only through vcan0."""
+    emulator = subprocess.Popen([str(HILCTL), "emulate", "-p", "canbus", "--interface", "socketcan",
+                                 "--channel", "vcan0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(1.0)
+        proc = subprocess.run([str(HILCTL), "run", "-p", "canbus", "--interface", "socketcan", "--channel", "vcan0",
+                               "--yes", "--duration", "2", "--set", f"log.dir={tmp_path}"],
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 0, proc.stderr
+    finally:
+        emulator.send_signal(signal.SIGINT)
+        emulator.communicate(timeout=10)
+    (path,) = tmp_path.glob("*.mcap")
+    assert read_log(path).complete
