@@ -31,6 +31,8 @@ from hilctl.safety import Shaper, Supervisor
 from hilctl.stats import JointSummary, RunStats
 from hilctl.trajectory import BlendFromPose, Sine
 
+GIL_SWITCH_S = 100e-6
+
 
 def per_joint(lp: LoadedProfile, key: str, n: int) -> np.ndarray:
     """The profile's per-joint value at dotted `key` as an n-vector: a scalar applies to every joint."""
@@ -240,6 +242,7 @@ class Experiment:
         log = RunLog(path, self.robot.n, self.plant.has_truth, metadata, lossless=not self.on_can,
                      extra_topics=(TIMING_TOPIC, FRAMES_TOPIC) if self.on_can else ())
         notes: list[str] = []
+        switch_interval = sys.getswitchinterval()
         try:
             if self.on_can:
                 self.session.transport.sink = lambda t, d, m: log.record(FRAMES_TOPIC, t, frame_record(t, d, m))
@@ -250,12 +253,16 @@ class Experiment:
                     gc.collect()
                     gc.freeze()
                     gc.disable()
+                # Python hands the GIL between threads every 5 ms by default: longer than a period. The
+                # bus reader (and an in-process emulated arm) must get it within a fraction of one.
+                sys.setswitchinterval(GIL_SWITCH_S)
             outcome = run_loop(LoopParts(log=log, plant=self.plant, **self.parts), progress)
         finally:
             if self.on_can:
                 gc.enable()
                 gc.unfreeze()
                 untune()
+                sys.setswitchinterval(switch_interval)
                 counts = self.session.transport.counts
                 log.event(self.n_cycles * self.dt, "info", "replies",
                           f"expected {counts.expected}, missing {counts.missing}, late {counts.late}, "

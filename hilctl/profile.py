@@ -247,10 +247,18 @@ def _read_yaml(path: Path) -> dict[str, Any]:
     return data
 
 
-def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+def _merge(base: dict[str, Any], top: dict[str, Any], section: type[BaseModel]) -> dict[str, Any]:
+    """Sections merge key by key; values replace, mappings too (a driver's params are one value:
+    a profile for another driver must not inherit the base driver's keys)."""
     out = dict(base)
     for key, value in top.items():
-        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+        field = section.model_fields.get(key)
+        sub = field.annotation if field is not None else None
+        if isinstance(sub, type) and issubclass(sub, Section) and isinstance(value, dict) \
+                and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value, sub)
+        else:
+            out[key] = value
     return out
 
 
@@ -271,7 +279,7 @@ def _read_with_bases(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
         raise ProfileError(f"{path}: extends = {base!r}: profiles extend each other in a loop")
     base_data = _read_with_bases(base_path, (*seen, path.resolve()))
     _validate(base_data, base_path, {})  # a base's own mistakes are reported against the base's file
-    return _merge(base_data, data)
+    return _merge(base_data, data, Profile)
 
 
 def _validate(data: dict[str, Any], path: Path, overridden: dict[str, str]) -> Profile:

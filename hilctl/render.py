@@ -81,6 +81,15 @@ def _metric_table(title: str, joints: list[str], values: dict[str, np.ndarray], 
     return table
 
 
+def _timing_line(t: dict | None, config: dict) -> str:
+    if t is None:
+        return "stepped simulation clock: no real-time figures" if config.get("plant") == "sim" else "no /hil/timing"
+    us = 1e6
+    return (f"lateness mean {t['mean'] * us:.0f} µs, std {t['std'] * us:.0f}, p50 {t['p50'] * us:.0f}, "
+            f"p99 {t['p99'] * us:.0f}, max {t['max'] * us:.0f} µs; {t['missed']} missed periods; "
+            f"compute p50 {t['compute_p50'] * us:.0f} µs")
+
+
 def report_view(r: RunReport) -> Group:
     c = r.config
     header = Table.grid(padding=(0, 2))
@@ -95,8 +104,7 @@ def report_view(r: RunReport) -> Group:
         ("duration", f"{c.get('duration_s', '?')} s at {c.get('rate_hz', '?')} Hz; {r.cycles} cycles logged"),
         ("errors", f"e = q_d − {r.error_reference} ({'true' if r.error_reference == 'q_true' else 'measured'}"
                    f" position); 'after' = t ≥ {r.transient_s:g} s; band ±{r.band_rad * 1e3:g} mrad"),
-        ("timing", "stepped simulation clock: no real-time figures" if c.get("plant") == "sim"
-                   else "no /hil/timing in this log"),
+        ("timing", _timing_line(r.timing, c)),
     ]
     for key, value in rows:
         header.add_row(key, value)

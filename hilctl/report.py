@@ -98,6 +98,7 @@ class RunReport:
     metrics: dict[str, np.ndarray]
     observer: dict[str, np.ndarray] | None
     events: list[dict] = field(default_factory=list)
+    timing: dict[str, float] | None = None  # real-time runs: lateness (s) and missed periods
 
     @property
     def faults(self) -> list[dict]:
@@ -120,7 +121,7 @@ class RunReport:
             "band_rad": self.band_rad,
             "metrics": arr(self.metrics),
             "observer": None if self.observer is None else arr(self.observer),
-            "timing": None,
+            "timing": self.timing,
             "events": self.events,
             "faults": self.faults,
         }
@@ -187,6 +188,14 @@ def analyse(log: LogData, transient_s: float | None = None, band_rad: float = 1e
             "rms_d_error": rms(d_err),
             "rms_d_error_after": rms(d_err[after]),
         }
+    timing = None
+    if log.timing:
+        late = log.timing["lateness"]
+        timing = {"cycles": int(late.size), "mean": float(np.mean(late)), "std": float(np.std(late)),
+                  "p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
+                  "max": float(np.max(late)), "missed": int(np.nansum(log.timing["missed"])),
+                  "compute_p50": float(np.percentile(log.timing["observe"] + log.timing["control"]
+                                                     + log.timing["shape"], 50))}
     names = meta.get("joint_names", "")
     joint_names = names.split(",") if names and len(names.split(",")) == n else [f"joint {i + 1}" for i in range(n)]
     return RunReport(
@@ -201,6 +210,7 @@ def analyse(log: LogData, transient_s: float | None = None, band_rad: float = 1e
         metrics=metrics,
         observer=observer,
         events=list(log.events),
+        timing=timing,
     )
 
 

@@ -34,13 +34,14 @@ def frames(path: Path) -> list[dict]:
         return [orjson.loads(m.data) for _, _, m in mcap.reader.make_reader(f).iter_messages(topics=["/can/frames"])]
 
 
-def test_the_emulated_arm_tracks_over_the_virtual_bus(tmp_path):
+@pytest.mark.parametrize("profile", ["canbus", "canbus-cia402"])
+def test_the_emulated_arm_tracks_over_the_virtual_bus(tmp_path, profile):
     """400 Hz for 3 s: every scheduled cycle is logged once (exact count, none skipped), the arm follows
     the blended reference within 15 mrad on every joint, and nothing sits at the torque limit.
 
     15 mrad: the wrists carry ~0.02 N·m, four steps of the motors' 12-bit torque code (4.9 mN·m), so
     quantisation alone costs a few mrad there (measured: 1–5 mrad mean, ≤ 12 mrad peak)."""
-    result = emulated_run(tmp_path, duration=3.0)
+    result = emulated_run(tmp_path, duration=3.0, profile=profile)
     assert not result.outcome.fault, result.outcome.reason
     log = read_log(result.log_path)
     missed = result.outcome.timing["missed"]
@@ -55,6 +56,7 @@ def test_the_emulated_arm_tracks_over_the_virtual_bus(tmp_path):
     assert len(log.timing["lateness"]) == len(log.k) and np.all(np.isfinite(log.timing["read"]))
     dirs = {f["dir"] for f in frames(result.log_path)}
     assert dirs == {"tx", "rx"} and log.frames >= 12 * len(log.k)
+    assert log.metadata["driver"] == {"canbus": "mit", "canbus-cia402": "cia402"}[profile]
     assert result.replies.success_rate > 0.98
 
 
@@ -65,19 +67,26 @@ def test_a_joint_that_stops_answering_stops_the_run_safely(tmp_path):
     assert result.outcome.fault and "no feedback from joint 3" in result.outcome.reason
     log = read_log(result.log_path)
     assert [e["kind"] for e in log.events][:3] == ["start", "fault", "stop"]
-    rx3 = [f["t"] for f in frames(result.log_path) if f["dir"] == "rx" and f["id"] == 0x13]
+    rx3 = [f["t"] for f in frames(result.log_path) if f["dir"] == "rx" and f["id"] == 0x13]  # MST_ID 3
     last_reply, stopped = max(rx3), log.t[-1]
     assert stopped - last_reply <= 4 / 400 + 1e-9
     disables = {f["id"] for f in frames(result.log_path) if f["dir"] == "tx" and bytes.fromhex(f["data"]) == DISABLE}
     assert disables == {1, 2, 3, 4, 5, 6}
 
 
-def test_a_motor_fault_flag_stops_the_run(tmp_path):
-    result = emulated_run(tmp_path, "emulator.faults.motor_fault={2: [0.5, overcurrent]}")
-    assert result.outcome.fault and "joint 2 reports a motor fault: over-current" in result.outcome.reason
+@pytest.mark.parametrize("profile", ["canbus", "canbus-cia402"])
+def test_a_motor_fault_flag_stops_the_run(tmp_path, profile):
+    result = emulated_run(tmp_path, "emulator.faults.motor_fault={2: [0.5, overcurrent]}", profile=profile)
+    assert result.outcome.fault and "joint 2 reports a motor fault" in result.outcome.reason
     log = read_log(result.log_path)
     fault = next(e for e in log.events if e["kind"] == "fault")
-    assert "over-current" in fault["reason"] and log.t[-1] < 0.6
+    assert "joint 2" in fault["reason"] and log.t[-1] < 0.6
+
+
+def test_a_silent_drive_stops_a_cia402_run(tmp_path):
+    result = emulated_run(tmp_path, "emulator.faults.silent={5: 0.5}", profile="canbus-cia402")
+    assert result.outcome.fault and "no feedback from joint 5" in result.outcome.reason
+    assert read_log(result.log_path).t[-1] < 0.5 + 5 / 400
 
 
 def test_late_replies_are_counted_not_used_as_fresh(tmp_path):
@@ -150,3 +159,64 @@ def test_emulator_and_run_in_two_processes_over_vcan0(tmp_path):
         emulator.communicate(timeout=10)
     (path,) = tmp_path.glob("*.mcap")
     assert read_log(path).complete
+
+
+def test_a_listener_that_raises_never_kills_reception():
+    import can
+
+    from hilctl.plants.can import CanTransport
+
+    host = can.Bus(interface="virtual", channel="listener-test", ignore_config=True)
+    other = can.Bus(interface="virtual", channel="listener-test", ignore_config=True)
+    transport = CanTransport(host)
+    try:
+        def explode(msg):
+            raise RuntimeError("a buggy listener")
+
+        transport._listeners.insert(0, explode)
+        for i in range(5):
+            other.send(can.Message(arbitration_id=0x100 + i, data=b"\x01", is_extended_id=False))
+        got = []
+        deadline = time.monotonic() + 2
+        while len(got) < 5 and time.monotonic() < deadline:
+            try:
+                got.append(transport._rx.get(timeout=0.1).arbitration_id)
+            except Exception:  # noqa: BLE001 - queue.Empty: keep waiting until the deadline
+                pass
+        assert got == [0x100, 0x101, 0x102, 0x103, 0x104]
+    finally:
+        transport.close()
+        other.shutdown()
+
+
+class _FlakyBus:
+    """A bus whose transmit queue is full for the first `full` sends (ENOBUFS / buffer full)."""
+
+    def __init__(self, full: int):
+        self.full, self.sent = full, []
+
+    def send(self, msg, timeout=None):
+        import can
+
+        if self.full:
+            self.full -= 1
+            raise can.CanOperationError("Failed to transmit: No buffer space available [Error Code 105]")
+        self.sent.append(msg)
+
+
+def test_a_full_transmit_queue_is_retried_with_bounded_back_off():
+    import can
+
+    from hilctl.plants.can import SEND_RETRIES, BusError, CanTransport, ReplyCounts
+
+    transport = CanTransport.__new__(CanTransport)  # the send path only: no bus reader thread
+    transport.sink, transport.counts = None, ReplyCounts()
+    transport.bus = _FlakyBus(full=2)
+    msg = can.Message(arbitration_id=1, data=b"\x00" * 8, is_extended_id=False)
+    transport.send([msg])
+    assert transport.bus.sent == [msg] and transport.counts.send_retries == 2
+    transport.bus = _FlakyBus(full=100)
+    started = time.monotonic()
+    with pytest.raises(BusError, match="retries"):
+        transport.send([msg])
+    assert time.monotonic() - started < 0.1 and transport.counts.send_retries == 2 + SEND_RETRIES
