@@ -121,9 +121,8 @@ def _preflight(exp, yes: bool) -> None:
         raise
     console.print(preflight_table(rows, session, exp.bus_load, exp.lp.profile))
     bad = [r.joint for r in rows if not (r.answered and r.within_limits and r.fault is None)]
-    known = any(r.answered for r in rows)
     if session.needs_consent:
-        if bad and known:
+        if bad:
             exp.close()
             raise HilctlError(f"preflight failed for {', '.join(bad)}: not enabling torque")
         if not yes and not typer.confirm("Enable torque and run the trajectory on this arm?", default=False):

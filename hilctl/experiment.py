@@ -31,7 +31,7 @@ from hilctl.safety import Shaper, Supervisor
 from hilctl.stats import JointSummary, RunStats
 from hilctl.trajectory import BlendFromPose, Sine
 
-GIL_SWITCH_S = 100e-6
+GIL_SWITCH_S = 1e-3  # measured on the 2-core VM, 400 Hz: 100 µs thrashes (compute p50 ×2.5), 1 ms is best
 
 
 def per_joint(lp: LoadedProfile, key: str, n: int) -> np.ndarray:

@@ -387,3 +387,83 @@ def test_a_safety_fault_stops_the_run_and_is_in_the_log(tmp_path):
     assert "tracking error" in fault["reason"] and fault["reason"] == log.events[2]["reason"]
     # The last logged cycle is the one before the fault: its error was still inside the limit.
     assert np.max(np.abs(log.fields["e"][-1])) <= 0.001
+
+
+def test_hilctl_emulate_serves_until_interrupted(tmp_path):
+    """`hilctl emulate` starts the emulated arm on the profile's driver and stops cleanly on Ctrl-C."""
+    proc = subprocess.Popen([str(HILCTL), "emulate", "-p", "canbus", "--interface", "virtual", "--channel", "x"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert "emulating mit arm of profile canbus on virtual:x" in out and "stopped" in out
+    assert "Traceback" not in err
+
+
+class _Session:
+    def __init__(self, consent: bool):
+        self.needs_consent, self.interface, self.channel, self.emulated = consent, "socketcan", "can0", False
+
+    def preflight(self):
+        from hilctl.canrun import PreflightRow
+
+        return [PreflightRow(f"j{i}_joint", True, 0.0, True, None) for i in range(6)]
+
+
+class _Exp:
+    """What the preflight of `hilctl run` sees of an experiment on a (pretend) real bus."""
+
+    def __init__(self, session):
+        from hilctl.profile import load_profile
+
+        self.session, self.bus_load, self.closed = session, 0.65, False
+        self.lp = load_profile("canbus")
+
+    def connect(self):
+        return self.session
+
+    def close(self):
+        self.closed = True
+
+
+def test_torque_on_a_real_bus_needs_consent(monkeypatch):
+    import typer
+
+    from hilctl import cli
+    from hilctl.errors import HilctlError
+
+    monkeypatch.setattr(typer, "confirm", lambda *a, **k: False)
+    exp = _Exp(_Session(consent=True))
+    with pytest.raises(HilctlError, match="no consent"):
+        cli._preflight(exp, yes=False)
+    assert exp.closed
+    monkeypatch.setattr(typer, "confirm", lambda *a, **k: pytest.fail("--yes must not prompt"))
+    cli._preflight(_Exp(_Session(consent=True)), yes=True)
+    cli._preflight(_Exp(_Session(consent=False)), yes=False)  # the in-process virtual bus: no prompt
+
+
+def test_a_failed_preflight_refuses_torque_even_with_yes():
+    from hilctl import cli
+    from hilctl.canrun import PreflightRow
+    from hilctl.errors import HilctlError
+
+    session = _Session(consent=True)
+    session.preflight = lambda: [PreflightRow("a_joint", True, 0.0, True, None),
+                                 PreflightRow("b_joint", True, 4.0, False, None),
+                                 PreflightRow("c_joint", False, float("nan"), False, None)]
+    exp = _Exp(session)
+    with pytest.raises(HilctlError, match="preflight failed for b_joint, c_joint"):
+        cli._preflight(exp, yes=True)
+    assert exp.closed
+
+
+def test_a_bus_where_nothing_answers_refuses_torque():
+    from hilctl import cli
+    from hilctl.canrun import PreflightRow
+    from hilctl.errors import HilctlError
+
+    session = _Session(consent=True)
+    session.preflight = lambda: [PreflightRow(f"j{i}_joint", False, float("nan"), False, None) for i in range(6)]
+    with pytest.raises(HilctlError, match="preflight failed"):
+        cli._preflight(_Exp(session), yes=True)
