@@ -5,17 +5,16 @@ from __future__ import annotations
 import numpy as np
 
 
+# d_i = A_i·sin(ω_i t) + B_i·e^(−10t), one vector expression instead of six scalar ones.
+_PAPER_A = np.array([1.0, 0.4, 1.0, 0.2, 1.0, 0.4])
+_PAPER_W = np.array([1.0, np.pi, 1.0, 2 * np.pi, 1.0, 2 * np.pi])
+_PAPER_B = np.array([1.0, 0.0, 1.0, 0.0, 1.0, 0.0])
+
+
 def paper(t: float) -> np.ndarray:
-    """The six-joint disturbance of the paper's section 5 (N·m)."""
-    decay = np.exp(-10.0 * t)
-    return np.array([
-        np.sin(t) + decay,
-        0.4 * np.sin(np.pi * t),
-        np.sin(t) + decay,
-        0.2 * np.sin(2 * np.pi * t),
-        np.sin(t) + decay,
-        0.4 * np.sin(2 * np.pi * t),
-    ])
+    """The six-joint disturbance of the paper's section 5 (N·m):
+    [sin t + e^(−10t), 0.4 sin πt, sin t + e^(−10t), 0.2 sin 2πt, sin t + e^(−10t), 0.4 sin 2πt]."""
+    return _PAPER_A * np.sin(_PAPER_W * t) + _PAPER_B * np.exp(-10.0 * t)
 
 
 class Disturbance:

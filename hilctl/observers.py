@@ -32,6 +32,7 @@ class NominalDynamics:
         self.model = model
         self.data = model.createData()
         self.n = model.nv
+        self._zero = np.zeros(model.nv)
 
     def accel(self, q, v, tau):
         return pin.aba(self.model, self.data, q, v, tau)
@@ -41,9 +42,9 @@ class NominalDynamics:
         return self.data.ddq, self.data.ddq_dq, self.data.ddq_dv
 
     def inertia_times(self, q, x):
-        """M0(q)·x; crba fills only M's upper triangle."""
-        M = pin.crba(self.model, self.data, q)
-        return np.triu(M) @ x + np.triu(M, 1).T @ x
+        """M0(q)·x as RNEA(q, 0, x) − g(q): two recursive passes, no mass matrix formed."""
+        return pin.rnea(self.model, self.data, q, self._zero, x) - pin.computeGeneralizedGravity(
+            self.model, self.data, q)
 
 
 def fal(x: np.ndarray, alpha: float, delta: float) -> np.ndarray:
@@ -139,8 +140,11 @@ class EkfEso(Observer):
         self.R = measurement_std**2 * np.eye(n)
         self.P0 = np.diag(np.repeat(np.square(initial_std), n))
         self.P = self.P0.copy()
+        self._I, self._I3 = np.eye(n), np.eye(3 * n)
+        # F's blocks that do not depend on the state are set once; update() fills the four that do.
         self.F = np.eye(3 * n)
-        self.x = np.zeros(3 * n)
+        self.F[:n, 2 * n:] = 0.5 * dt * dt * self._I
+        self.F[n:2 * n, 2 * n:] = dt * self._I
 
     def reset(self, y0):
         super().reset(y0)
@@ -154,13 +158,11 @@ class EkfEso(Observer):
         # x⁻ = f(x): constant-acceleration step over dt; F is its exact Jacobian.
         q += dt * v + 0.5 * dt * dt * qdd
         v += dt * qdd
-        half = 0.5 * dt * dt
-        F[:n, :n] = np.eye(n) + half * j_q
-        F[:n, n:2 * n] = dt * np.eye(n) + half * j_v
-        F[:n, 2 * n:] = half * np.eye(n)
+        half, eye = 0.5 * dt * dt, self._I
+        F[:n, :n] = eye + half * j_q
+        F[:n, n:2 * n] = dt * eye + half * j_v
         F[n:2 * n, :n] = dt * j_q
-        F[n:2 * n, n:2 * n] = np.eye(n) + dt * j_v
-        F[n:2 * n, 2 * n:] = dt * np.eye(n)
+        F[n:2 * n, n:2 * n] = eye + dt * j_v
         P = F @ self.P @ F.T + self.Q
         # H = [I 0 0]: P Hᵀ is P's first n columns, H P Hᵀ its top-left block.
         PHt = P[:, :n]
@@ -170,7 +172,7 @@ class EkfEso(Observer):
         q += correction[:n]
         v += correction[n:2 * n]
         a += correction[2 * n:]
-        IKH = np.eye(3 * n)
+        IKH = self._I3.copy()
         IKH[:, :n] -= K
         self.P = IKH @ P @ IKH.T + K @ self.R @ K.T
 

@@ -94,3 +94,18 @@ def test_ee_nftsmc_tracks_the_sim_profile(tmp_path):
     mean_abs_e = np.mean(np.abs(log.fields["q_des"][after] - log.fields["q_true"][after]), axis=0)
     assert np.all(mean_abs_e < 2.5e-3), mean_abs_e
     assert np.allclose(mean_abs_e, result.summary.mean_e_after)  # the run summary agrees with the log
+
+
+def test_the_disturbance_torque_from_rnea_equals_the_mass_matrix_product(tmp_path):
+    """d̂ = M0(q̂)·â is logged through RNEA(q, 0, â) − g(q); it must equal the CRBA mass matrix times â."""
+    from hilctl.observers import NominalDynamics
+
+    exp = Experiment(load_profile("sim", [f"log.dir={tmp_path}"]), "e-e-nftsmc")
+    model = exp.robot.nominal
+    dyn, data = NominalDynamics(model), model.createData()
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        q, a = rng.uniform(-2, 2, 6), rng.normal(0, 5, 6)
+        M = pin.crba(model, data, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        np.testing.assert_allclose(dyn.inertia_times(q, a), M @ a, rtol=1e-10, atol=1e-12)
