@@ -59,6 +59,9 @@ def run(
         "seed": (f"--seed {seed}", seed),
     }
     lp = load_profile(profile, set_ or [], options)
+    if lp.profile.plant.kind != "can" and (emulate or interface or channel):
+        raise HilctlError(f"{lp.source}: --emulate, --interface and --channel need a CAN profile "
+                          "(plant.kind: can), e.g. --profile canbus")
     experiments = [Experiment(lp, name, emulate, interface, channel) for name in lp.profile.controllers]
     signal.signal(signal.SIGTERM, _terminate)
     faulted, results = False, []
@@ -103,7 +106,7 @@ def _progress_bar():
         TextColumn("[bold]{task.description}"),
         BarColumn(),
         TaskProgressColumn(),
-        TextColumn("{task.fields[sim]:.2f} s simulated"),
+        TextColumn("t = {task.fields[sim]:.2f} s"),
         TimeElapsedColumn(),
         console=console,
     )
