@@ -142,8 +142,15 @@ def test_a_real_bus_needs_a_can_capable_kernel_or_says_why(tmp_path):
     assert not list(tmp_path.glob("*.mcap"))
 
 
-@pytest.mark.skipif(not can_interfaces_available(),
-                    reason="no AF_CAN on this kernel (CONFIG_CAN unset): no vcan0 to test against")
+def _vcan0_missing() -> str | None:
+    if not can_interfaces_available():
+        return "no AF_CAN on this kernel (CONFIG_CAN unset): no vcan0 to test against"
+    if not Path("/sys/class/net/vcan0").exists():
+        return "no vcan0 (ip link add dev vcan0 type vcan && ip link set up vcan0)"
+    return None
+
+
+@pytest.mark.skipif(_vcan0_missing() is not None, reason=str(_vcan0_missing()))
 def test_emulator_and_run_in_two_processes_over_vcan0(tmp_path):
     """`hilctl emulate` in one process, `hilctl run` in another, connected only through vcan0."""
     emulator = subprocess.Popen([str(HILCTL), "emulate", "-p", "canbus", "--interface", "socketcan",
