@@ -105,8 +105,12 @@ def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
     if math.isnan(x):
         raise ValueError("cannot encode NaN")
     top = (1 << bits) - 1
-    u = int((min(max(x, lo), hi) - lo) * top / (hi - lo))
-    return min(max(u, 0), top)  # guards the ends against float error in the scaling
+    if x >= hi:  # the ends exactly: (hi − lo)·top/(hi − lo) can come out a hair under top in float64
+        return top
+    if x <= lo:
+        return 0
+    u = int((x - lo) * top / (hi - lo))
+    return min(max(u, 0), top)
 
 
 def uint_to_float(u: int, lo: float, hi: float, bits: int) -> float:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-
 # d_i = A_i·sin(ω_i t) + B_i·e^(−10t), one vector expression instead of six scalar ones.
 _PAPER_A = np.array([1.0, 0.4, 1.0, 0.2, 1.0, 0.4])
 _PAPER_W = np.array([1.0, np.pi, 1.0, 2 * np.pi, 1.0, 2 * np.pi])
