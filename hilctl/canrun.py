@@ -158,7 +158,7 @@ class CanSession:
 
     def preflight(self) -> list[PreflightRow]:
         states = self.host.probe(self.transport)
-        self.transport.drain()
+        self.transport.discard_stale(self.host)
         lim = self.robot.limits
         rows = []
         for j, name in enumerate(self.robot.joint_names):

@@ -37,6 +37,7 @@ class RealTimeClock:
         self.missed = 0  # periods skipped over the run
         self.missed_now = 0  # periods skipped just before the current cycle
         self.lateness = 0.0  # how late the current cycle started, s
+        self.overran = False  # the last cycle ran past the next deadline
         self.t0 = 0.0
 
     def start(self) -> None:
@@ -53,6 +54,7 @@ class RealTimeClock:
         target = self.t0 + self.k * dt
         now = perf()
         self.missed_now = 0
+        self.overran = now > target  # the cycle did not finish before the next deadline
         if now > target + dt:  # a whole period or more lost: skip to the next deadline still ahead
             skip = int((now - target) / dt)
             self.k += skip

@@ -11,13 +11,16 @@
 
 from __future__ import annotations
 
+import signal
+import threading
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 
-from hilctl.errors import LogError, SafetyFault
+from hilctl.errors import HilctlError, LogError, SafetyFault
 from hilctl.log import TIMING_TOPIC
 
 
@@ -59,29 +62,31 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
     realtime = getattr(clock, "realtime", False)
     perf = time.perf_counter
     timing = Timing(parts.n_cycles) if realtime else None
-    y = plant.start()
-    obs.reset(y)
-    shaper.reset()
-    if hasattr(traj, "start_from"):
-        traj.start_from(y)
-    log.event(0.0, "start", "run started", f"{parts.n_cycles} cycles")
     overruns = 0
-    clock.start()
-    try:
+    try:  # from here on torque may be enabled: every way out goes through plant.stop()
+        y = plant.start()
+        obs.reset(y)
+        shaper.reset()
+        if hasattr(traj, "start_from"):
+            traj.start_from(y)
+        log.event(0.0, "start", "run started", f"{parts.n_cycles} cycles")
+        clock.start()
         while (k := clock.k) < parts.n_cycles:
             t = clock.now()
             t_read = perf()
             if k:
                 y = plant.exchange(tau)
+                sup.check_plant(plant)  # before the observer takes a stale or faulted reading
             t_obs = perf()
             if k:
-                obs.update(y, tau)
+                # The torque the measured state evolved under: the one just sent in simulation, the
+                # one before on a bus, whose replies carry the state from before the command they answer.
+                obs.update(y, plant.measured_under)
             t_ctrl = perf()
             q_d, qd_d, qdd_d = traj.sample(t)
             tau_c, e, s = ctrl.compute(q_d, qd_d, qdd_d, obs.q, obs.qd, obs.a)
             t_shape = perf()
             sup.check(y, obs.qd, e)
-            sup.check_plant(plant)
             tau = shaper.shape(tau_c, y, obs.qd)
             t_write = perf()
             row[0], row[1], row[2], row[3] = q_d, qd_d, qdd_d, y
@@ -100,11 +105,11 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
             if timing is not None:
                 missed = clock.missed_now
                 phases = (t_obs - t_read, t_ctrl - t_obs, t_shape - t_ctrl, t_write - t_shape, perf() - t_write)
-                timing.add(k, clock.lateness, missed)
+                timing.add(clock.lateness)
                 log.record(TIMING_TOPIC, t, {"k": k, "t": t, "lateness": clock.lateness, "read": phases[0],
                                              "observe": phases[1], "control": phases[2], "shape": phases[3],
                                              "write": phases[4], "missed": missed})
-                overruns = overruns + 1 if missed else 0
+                overruns = overruns + 1 if clock.overran else 0
                 if overruns >= sup.max_consecutive_overruns:
                     raise SafetyFault(f"{overruns} consecutive cycles missed their deadline")
             if progress is not None and k % progress_every == 0:
@@ -116,15 +121,30 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
         log.event(t, "fault", reason, f"cycle {k}")
     except KeyboardInterrupt as exc:
         reason, fault, interrupted = f"interrupted ({exc or 'Ctrl-C'})", True, True
-    except LogError as exc:
+    except HilctlError as exc:  # the log writer died, the bus refused a frame, the arm refused to come up
         reason, fault = str(exc), True
     finally:
-        plant.stop()
+        with signals_held():  # a second Ctrl-C must not cut the stop sequence short
+            plant.stop()
         log.event(t, "stop", reason, f"{done} cycles")
     if progress is not None:
         progress(done)
     return LoopOutcome(cycles=done, reason=reason, fault=fault, interrupted=interrupted,
                        timing=None if timing is None else timing.summary(getattr(clock, "missed", 0)))
+
+
+@contextmanager
+def signals_held():
+    """SIGINT, SIGTERM and SIGHUP wait (are delivered after) while the block runs, on the main thread."""
+    held = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 class Timing:
@@ -134,7 +154,7 @@ class Timing:
         self.lateness = np.zeros(n)
         self.count = 0
 
-    def add(self, k: int, lateness: float, missed: int) -> None:
+    def add(self, lateness: float) -> None:
         if self.count < self.lateness.size:
             self.lateness[self.count] = lateness
             self.count += 1

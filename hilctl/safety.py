@@ -32,6 +32,9 @@ class Shaper:
         tau = np.where(push_up, np.maximum(tau, 0.0), tau)
         if self.max_step is not None:
             tau = np.clip(tau, self.prev - self.max_step, self.prev + self.max_step)
+            # The rate limit must not keep pushing outward at a limit: cutting toward zero is always allowed.
+            tau = np.where(push_down, np.minimum(tau, 0.0), tau)
+            tau = np.where(push_up, np.maximum(tau, 0.0), tau)
         self.prev[:] = tau
         return tau
 
@@ -62,6 +65,10 @@ class Supervisor:
             raise SafetyFault(f"no feedback from joint {j + 1} for {int(stale[j])} cycles")
 
     def check(self, q: np.ndarray, qd: np.ndarray, e: np.ndarray) -> None:
+        for name, x in (("position", q), ("velocity", qd), ("tracking error", e)):
+            if not np.all(np.isfinite(x)):  # NaN compares false with every limit: catch it first
+                j = int(np.flatnonzero(~np.isfinite(x))[0])
+                raise SafetyFault(f"joint {j + 1} {name} is not finite ({x[j]})")
         if np.any((q < self.q_lo) | (q > self.q_hi)):
             j = int(np.flatnonzero((q < self.q_lo) | (q > self.q_hi))[0])
             raise SafetyFault(f"joint {j + 1} position {q[j]:.4f} rad outside its limits")

@@ -657,7 +657,7 @@ def test_with_the_real_transport_and_emulator(rigs):
         transport = plants_can.CanTransport(plants_can.open_bus("virtual", channel, 1_000_000, host.reply_filters()))
         states = host.bring_up(transport)
         assert [device.state(j) for j in range(N)] == [OPERATION_ENABLED] * N and len(states) == N
-        transport.drain()
+        transport.discard_stale(host)
         for _ in range(3):
             cycle = host.cycle(np.full(N, 0.3))
             transport.send(cycle.frames)

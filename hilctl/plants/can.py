@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import errno
 import queue
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -124,19 +123,27 @@ class CanTransport:
             joint, state = decoded
             if joint in states:
                 counts.late += 1
+                if states[joint].fault and not state.fault:  # a fault (an EMCY) is not overwritten
+                    state.fault = states[joint].fault
             states[joint] = state
             counts.received += 1
         return states
 
-    def drain(self) -> None:
-        """Drop what is queued (e.g. replies to bring-up frames) so a cycle starts clean."""
+    def discard_stale(self, driver: Driver) -> int:
+        """Drop what arrived after the last collect's deadline: replies to an earlier command must never
+        pass for replies to the next one. Returns how many of them were this arm's replies."""
+        stale = 0
         while True:
             try:
                 msg = self._rx.get_nowait()
             except queue.Empty:
-                return
+                return stale
             if self.sink is not None:
                 self.sink(self.now(), "rx", msg)
+            try:
+                stale += driver.decode(msg) is not None
+            except DecodeError:
+                self.counts.malformed += 1
 
     def canopen_network(self):
         """A canopen Network on this bus, sharing this transport's reader thread (one Notifier per bus)."""
@@ -193,29 +200,37 @@ class CanPlant:
         self.faults: dict[int, str] = {}
         self.started = False
         self._stopped = False
-        self._lock = threading.Lock()
+        self._sent = np.zeros(self.n)  # the command of the last exchange
+        self.measured_under = np.zeros(self.n)  # what the state in the latest replies evolved under
 
     def _absorb(self, states: dict[int, JointState]) -> None:
         self.fresh[:] = False
         self.faults = {}
         for joint, state in states.items():
-            self.q[joint] = state.q
-            self.fresh[joint] = True
             if state.fault:
                 self.faults[joint] = state.fault
+            if not np.isfinite(state.q):  # e.g. an EMCY: a fault without a position, not a reading
+                continue
+            self.q[joint] = state.q
+            self.fresh[joint] = True
         self.stale_cycles[self.fresh] = 0
         self.stale_cycles[~self.fresh] += 1
 
     def start(self) -> np.ndarray:
         """Enable torque (zero command) and return the measured pose; the loop starts from it."""
+        self.started = True  # from the first enable frame on, stop() must disable
         states = self.driver.bring_up(self.transport)
-        self.started = True
         self._absorb(states)
-        self.transport.drain()
+        self.transport.discard_stale(self.driver)
+        self.transport.t0 = time.monotonic()  # /can/frames on the same time base as the cycles
         return self.q.copy()
 
     def exchange(self, tau: np.ndarray) -> np.ndarray:
         cycle = self.driver.cycle(tau)
+        self.transport.counts.late += self.transport.discard_stale(self.driver)
+        # A reply carries the state from before the command it answers: this exchange's replies show
+        # the arm under the previous command.
+        self.measured_under, self._sent = self._sent, np.array(tau, float)
         self.transport.send(cycle.frames)
         states = self.transport.collect(self.driver, cycle.expected, self.reply_timeout_s)
         self.transport.counts.expected += cycle.expected
@@ -224,27 +239,19 @@ class CanPlant:
         return self.q.copy()
 
     def stop(self) -> None:
-        """Zero torque, then disable: on a fault, at the end, on Ctrl-C. Idempotent, never raises."""
-        with self._lock:
-            if self._stopped:
-                return
+        """Zero torque, then disable: on a fault, at the end, on Ctrl-C. Idempotent; an error in the
+        sequence is kept to the end of it (the loop holds signals meanwhile)."""
+        if self._stopped or not self.started:
             self._stopped = True
-        if self.started:
-            try:
-                self.driver.shut_down(self.transport)
-            except Exception:  # noqa: BLE001 - shut_down must not raise; the motors' watchdogs remain
-                pass
+            return
+        self._stopped = True
+        try:
+            self.driver.shut_down(self.transport)
+        except Exception:  # noqa: BLE001 - shut_down must not raise; it has done what it could
+            pass
 
 
 # --- bus capacity ----------------------------------------------------------------------------------
-
-def frame_bits(data_bytes: int, extended: bool = False, worst_case: bool = True) -> int:
-    """Bits of one classic CAN data frame on the wire, with the 3-bit intermission; worst-case stuffing
-    adds a bit for every 4 of the stuffable ones (SOF to CRC)."""
-    base = (64 if extended else 44) + 8 * data_bytes + 3
-    stuffable = (54 if extended else 34) + 8 * data_bytes
-    return base + ((stuffable - 1) // 4 if worst_case else 0)
-
 
 def max_rate_hz(bits_per_cycle: int, bitrate: int, max_load: float) -> float:
     return max_load * bitrate / bits_per_cycle

@@ -71,6 +71,11 @@ class SimPlant:
     def start(self) -> np.ndarray:
         return self.measure()
 
+    @property
+    def measured_under(self) -> np.ndarray:
+        """The torque the last measurement's state evolved under: the one just held."""
+        return self.tau
+
     def exchange(self, tau: np.ndarray) -> np.ndarray:
         """Hold τ over one control period, then return the measurement at the period's end."""
         self.tau = np.array(tau, float)
