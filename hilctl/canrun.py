@@ -27,12 +27,27 @@ def make_driver(lp: LoadedProfile, n: int) -> drivers.Driver:
         raise ProfileError(f"{lp.source}: {exc}") from None
 
 
+def reply_timeout(lp: LoadedProfile, host: drivers.Driver) -> float:
+    """How long a cycle waits for replies: at least the frames' time on the wire, less than a period."""
+    p = lp.profile
+    wire = host.bits_per_cycle() / p.bus.bitrate
+    period = 1.0 / p.rate_hz
+    timeout = p.bus.reply_timeout_s if p.bus.reply_timeout_s is not None else min(wire + 0.25 * period, 0.9 * period)
+    if not wire <= timeout < period:
+        raise ProfileError(f"{lp.where('bus.reply_timeout_s')} = {timeout * 1e3:.3g} ms: must be at least the "
+                           f"{wire * 1e3:.3g} ms the cycle's frames take on the wire and less than the "
+                           f"{period * 1e3:.3g} ms period")
+    return timeout
+
+
 def bus_load(lp: LoadedProfile, host: drivers.Driver) -> float:
     p = lp.profile
     try:
-        return check_bus_load(host.bits_per_cycle(), p.bus.bitrate, p.rate_hz, p.bus.max_load, lp.where("rate_hz"))
+        load = check_bus_load(host.bits_per_cycle(), p.bus.bitrate, p.rate_hz, p.bus.max_load, lp.where("rate_hz"))
     except HilctlError as exc:
         raise ProfileError(str(exc)) from None
+    reply_timeout(lp, host)
+    return load
 
 
 def injected_faults(lp: LoadedProfile) -> InjectedFaults:
@@ -142,7 +157,7 @@ class CanSession:
         except BaseException:
             self.close()
             raise
-        timeout = p.bus.reply_timeout_s or 0.5 / p.rate_hz
+        timeout = reply_timeout(lp, host)
         plant_cls = EmulatedCanPlant if emulate else CanPlant
         extra = (self.arm,) if emulate else ()
         self.plant = plant_cls(host, self.transport, timeout, *extra)

@@ -124,13 +124,14 @@ def _preflight(exp, yes: bool) -> None:
         raise
     console.print(preflight_table(rows, session, exp.bus_load, exp.lp.profile))
     bad = [r.joint for r in rows if not (r.answered and r.within_limits and r.fault is None)]
-    if session.needs_consent:
-        if bad:
-            exp.close()
-            raise HilctlError(f"preflight failed for {', '.join(bad)}: not enabling torque")
-        if not yes and not typer.confirm("Enable torque and run the trajectory on this arm?", default=False):
-            exp.close()
-            raise HilctlError("no consent: torque not enabled (pass --yes to skip the prompt)")
+    if bad:
+        exp.close()
+        raise HilctlError(f"preflight failed for {', '.join(bad)}: not enabling torque")
+    if session.needs_consent and not yes and not typer.confirm(
+            "Enable torque and run the trajectory on this arm?", default=False):
+        exp.close()
+        raise HilctlError("no consent: torque not enabled (pass --yes to skip the prompt)")
+    exp.consented = True
 
 
 def _print_summary(result) -> None:
@@ -253,11 +254,12 @@ def _show_comparison(datas, reports, baseline: str | None, json_out: str | None,
 def emulate(
     profile: str = typer.Option("canbus", "--profile", "-p", help="A CAN profile: its driver, IDs and arm."),
     set_: list[str] | None = typer.Option(None, "--set", metavar="KEY=VALUE", help="Override any profile key."),
-    interface: str | None = typer.Option(None, "--interface", help="python-can interface (profile: bus.interface)."),
-    channel: str | None = typer.Option(None, "--channel", help="Channel (profile: bus.channel), e.g. vcan0."),
+    interface: str = typer.Option("socketcan", "--interface", help="python-can interface."),
+    channel: str = typer.Option("vcan0", "--channel", help="Channel: a virtual bus (never the arm's own)."),
 ) -> None:
     """Serve an emulated arm on a bus: the device side of the profile's driver, backed by the simulated
-    arm, answering like the hardware (until Ctrl-C)."""
+    arm, answering like the hardware (until Ctrl-C). Defaults to vcan0, not the profile's bus: an
+    emulated arm on the real arm's bus would answer in its place."""
     import time
 
     from hilctl.canrun import serve

@@ -21,7 +21,7 @@ from hilctl import observers as obs
 from hilctl.canrun import CanSession, bus_load, make_driver
 from hilctl.clock import RealTimeClock, SimClock, tune_for_realtime, untune
 from hilctl.disturbance import Disturbance
-from hilctl.errors import ProfileError
+from hilctl.errors import HilctlError, ProfileError
 from hilctl.log import FRAMES_TOPIC, TIMING_TOPIC, RunLog
 from hilctl.loop import LoopOutcome, LoopParts, run_loop
 from hilctl.model import Robot, build_robot, load_urdf, urdf_path
@@ -191,10 +191,14 @@ class Experiment:
                                   else per_joint(lp, "safety.torque_limit", n))
         self.stats = RunStats(n, p.transient_s)
         trajectory = make_trajectory(lp, n)
+        if p.trajectory.relative and p.trajectory.blend_s <= 0:
+            raise ProfileError(f"{lp.where('trajectory.relative')}: a trajectory relative to the start pose "
+                               "needs trajectory.blend_s > 0")
         if p.trajectory.blend_s > 0:
-            trajectory = BlendFromPose(trajectory, p.trajectory.blend_s)
+            trajectory = BlendFromPose(trajectory, p.trajectory.blend_s, p.trajectory.relative)
         self.on_can = p.plant.kind == "can"
         self.session = None
+        self.consented = False  # set by whoever showed the preflight and got consent
         if self.on_can:
             self.host = make_driver(lp, n)
             self.bus_load = bus_load(lp, self.host)
@@ -233,14 +237,21 @@ class Experiment:
         lp, p = self.lp, self.lp.profile
         if self.on_can:
             self.connect()
+            if self.session.needs_consent and not self.consented:
+                self.close()
+                raise HilctlError("torque on a real bus needs the preflight and consent first (hilctl run)")
         path = log_path_for(Path(p.log.dir), lp.source.stem, self.controller, datetime.now(timezone.utc))
         started = time.perf_counter()
         metadata = run_metadata(lp, self.controller, self.observer_kind, self.robot, self.tau_max)
         if self.on_can:
             metadata |= {"bus": f"{self.session.interface}:{self.session.channel}", "driver": p.driver.name,
                          "bus_load": f"{self.bus_load:.3f}", "emulated": str(self.emulate).lower()}
-        log = RunLog(path, self.robot.n, self.plant.has_truth, metadata, lossless=not self.on_can,
-                     extra_topics=(TIMING_TOPIC, FRAMES_TOPIC) if self.on_can else ())
+        try:
+            log = RunLog(path, self.robot.n, self.plant.has_truth, metadata, lossless=not self.on_can,
+                         extra_topics=(TIMING_TOPIC, FRAMES_TOPIC) if self.on_can else ())
+        except BaseException:
+            self.close()  # nothing was enabled yet; release the bus and the emulated arm
+            raise
         notes: list[str] = []
         switch_interval = sys.getswitchinterval()
         try:

@@ -102,6 +102,7 @@ class TrajectoryConfig(Section):
     phase: PerJoint = 0.0  # rad
     offset: PerJoint = 0.0  # rad
     blend_s: NonNegativeFloat = 0.0  # start from the measured pose and blend into the reference
+    relative: bool = False  # offset counts from the measured start pose (needs blend_s > 0)
 
 
 class EsoConfig(Section):

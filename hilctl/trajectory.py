@@ -28,12 +28,16 @@ class BlendFromPose:
     s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ (zero velocity and acceleration at both ends of the blend):
     q_d = q0 + s·(q_inner − q0). The loop calls start_from(q0) once it has measured the pose."""
 
-    def __init__(self, inner, blend_s: float):
-        self.inner, self.blend_s = inner, blend_s
+    def __init__(self, inner, blend_s: float, relative: bool = False):
+        self.inner, self.blend_s, self.relative = inner, blend_s, relative
         self.q0: np.ndarray | None = None
 
     def start_from(self, q0: np.ndarray) -> None:
+        """relative: the reference's offset is taken from the measured pose, so the arm moves around
+        where it stands instead of travelling to an absolute pose."""
         self.q0 = np.array(q0, dtype=float)
+        if self.relative:
+            self.inner.offset = self.inner.offset + self.q0
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         q, qd, qdd = self.inner.sample(t)

@@ -5,7 +5,7 @@
 description: the canbus arm on six CiA 402 drives (cyclic synchronous torque) on can0, 400 Hz
 extends: canbus
 bus:
-  reply_timeout_s: 0.0012
+  reply_timeout_s: 0.0019   # 13 frames take up to 1.44 ms on the wire; the period is 2.5 ms
 driver:
   name: cia402
   params:

@@ -27,6 +27,7 @@ trajectory:                 # small and slow: ±0.15 rad at 0.5 rad/s around the
   amplitude: 0.15
   omega: 0.5
   offset: 0.0
+  relative: true            # offset counts from the measured start pose: the arm moves where it stands
   blend_s: 2.0              # from the measured pose into the reference, no jump
 
 observer:
@@ -51,7 +52,7 @@ bus:
   channel: can0
   bitrate: 1000000
   max_load: 0.8
-  reply_timeout_s: 0.0012   # half a period at 400 Hz
+  reply_timeout_s: 0.0019   # the 12 frames take up to 1.62 ms on the wire; the period is 2.5 ms
 
 driver:
   name: mit
