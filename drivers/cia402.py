@@ -78,7 +78,17 @@ from canopen.objectdictionary import (
 )
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from hilctl.driver import CycleFrames, DecodeError, Device, Driver, DriverError, EmulatedArm, JointState, Transport
+from hilctl.driver import (
+    CycleFrames,
+    DecodeError,
+    Device,
+    Driver,
+    DriverError,
+    EmulatedArm,
+    JointState,
+    Transport,
+    frame_bits,
+)
 from hilctl.errors import SafetyFault
 
 log = logging.getLogger(__name__)
@@ -171,14 +181,6 @@ def emcy_text(code: int) -> str:
         if code & mask == value:
             return text
     return "unknown error class"
-
-
-def frame_bits(n_bytes: int, worst_case: bool = True) -> int:
-    """Bits of one classic 2.0A data frame incl. the 3-bit intermission (§3): 44 + 8n, plus worst-case
-    stuffing of ⌊(34 + 8n − 1)/4⌋ over the bits from SOF to the CRC."""
-    if not 0 <= n_bytes <= 8:
-        raise ValueError(f"classic CAN carries 0..8 data bytes, not {n_bytes}")
-    return 44 + 8 * n_bytes + 3 + ((34 + 8 * n_bytes - 1) // 4 if worst_case else 0)
 
 
 # ---------------------------------------------------------------------------------------------- codec

@@ -35,7 +35,17 @@ from typing import Any
 import can
 import numpy as np
 
-from hilctl.driver import CycleFrames, DecodeError, Device, Driver, DriverError, EmulatedArm, JointState, Transport
+from hilctl.driver import (
+    CycleFrames,
+    DecodeError,
+    Device,
+    Driver,
+    DriverError,
+    EmulatedArm,
+    JointState,
+    Transport,
+    frame_bits,
+)
 from hilctl.errors import SafetyFault
 
 log = logging.getLogger(__name__)
@@ -208,15 +218,6 @@ def ak_fault(code: int) -> str | None:
     if code == 0:
         return None
     return AK_ERRORS.get(code, f"unknown error code {code}")
-
-
-def frame_bits(n_bytes: int, worst_case: bool = True) -> int:
-    """Bits of one classic 2.0A data frame incl. the 3-bit intermission (§3): 44 + 8n, stuffing over the
-    34 + 8n bits from SOF to the CRC adds at most ⌊(34 + 8n − 1)/4⌋."""
-    if not 0 <= n_bytes <= 8:
-        raise ValueError(f"classic CAN carries 0..8 data bytes, not {n_bytes}")
-    stuff = (34 + 8 * n_bytes - 1) // 4 if worst_case else 0
-    return 44 + 8 * n_bytes + 3 + stuff
 
 
 def _frame(arbitration_id: int, data: bytes) -> can.Message:

@@ -69,12 +69,20 @@ class RealTimeClock:
         self.lateness = perf() - target
 
 
-def tune_for_realtime(priority: int, cpu: int | None) -> list[str]:
+def tune_for_realtime(priority: int, cpu: int | None, helper_threads: tuple[int, ...] = ()) -> list[str]:
     """SCHED_FIFO at a modest priority and CPU affinity where permitted; what could not be done, in
-    words (an unprivileged user gets a working loop with more jitter, not an error)."""
+    words (an unprivileged user gets a working loop with more jitter, not an error). helper_threads
+    (native ids, e.g. the bus reader) get the same priority, else the loop would wait on a thread the
+    scheduler ranks below it."""
     import os
 
     notes = []
+    for tid in helper_threads:
+        if priority > 0:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            except (AttributeError, OSError):
+                pass  # reported below for the loop itself, which fails the same way
     if cpu is not None:
         try:
             os.sched_setaffinity(0, {cpu})

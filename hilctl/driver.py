@@ -24,6 +24,14 @@ from hilctl.errors import HilctlError
 ENTRY_POINT_GROUP = "hilctl.drivers"
 
 
+def frame_bits(n_bytes: int, worst_case: bool = True) -> int:
+    """Bits of one classic CAN 2.0A data frame on the wire, with the 3-bit intermission: 44 + 8n, plus
+    at worst one stuff bit per 4 of the 34 + 8n bits from SOF to the CRC. For drivers' bits_per_cycle."""
+    if not 0 <= n_bytes <= 8:
+        raise ValueError(f"classic CAN carries 0..8 data bytes, not {n_bytes}")
+    return 44 + 8 * n_bytes + 3 + ((34 + 8 * n_bytes - 1) // 4 if worst_case else 0)
+
+
 class DriverError(HilctlError):
     """A driver's configuration is invalid, or the arm refused to come up."""
 

@@ -257,7 +257,8 @@ class Experiment:
         try:
             if self.on_can:
                 self.session.transport.sink = lambda t, d, m: log.record(FRAMES_TOPIC, t, frame_record(t, d, m))
-                notes = tune_for_realtime(p.realtime.priority, p.realtime.cpu)
+                notes = tune_for_realtime(p.realtime.priority, p.realtime.cpu,
+                                          self.session.transport.reader_threads())
                 for note in notes:
                     log.event(0.0, "info", "real-time", note)
                 if p.realtime.gc_freeze:

@@ -83,6 +83,10 @@ class CanTransport:
     def now(self) -> float:
         return time.monotonic() - self.t0
 
+    def reader_threads(self) -> tuple[int, ...]:
+        """Native ids of the threads that read the bus (for real-time priority)."""
+        return tuple(t.native_id for t in getattr(self.notifier, "_readers", []) if hasattr(t, "native_id"))
+
     def send(self, frames: list[can.Message]) -> None:
         for msg in frames:
             for attempt in range(SEND_RETRIES + 1):
