@@ -90,12 +90,18 @@ def test_a_silent_drive_stops_a_cia402_run(tmp_path):
 
 
 def test_late_replies_are_counted_not_used_as_fresh(tmp_path):
-    """Replies held back by 1.5 periods from 0.5 s: they arrive in the next cycle's window and are counted
-    as missing, then late; the joints are stale for only one cycle at a time, so the run goes on."""
-    result = emulated_run(tmp_path, "emulator.faults.late_from_s=0.5", "emulator.faults.late_s=0.00375",
-                          "safety.max_stale_cycles=1000")
+    """Replies held back by 1.5 ms from 0.5 s arrive after the cycle's 1.9 ms deadline: the cycle counts
+    them missing, the next exchange discards them as late instead of taking them for fresh feedback.
+    (A reply late by more than a whole period cannot be told from a fresh one: neither MIT nor a CiA 402
+    TPDO without a SYNC counter carries a sequence number.)"""
+    result = emulated_run(tmp_path, "emulator.faults.late_from_s=0.5", "emulator.faults.late_s=0.0015",
+                          "safety.max_stale_cycles=1000", "safety.max_tracking_error=1.0",
+                          "safety.max_consecutive_overruns=100000")
     counts = result.replies
-    assert counts.missing > 100 and counts.late > 0
+    # The loop waits out the deadline every cycle from 0.5 s on, so it overruns and skips periods;
+    # hundreds of replies are counted missing, then discarded as late when they turn up.
+    assert counts.missing > 300 and counts.late > 50, counts
+    assert result.outcome.timing["missed"] > 0
 
 
 def test_a_rate_the_bus_cannot_carry_is_refused_with_what_would_fit(tmp_path):
