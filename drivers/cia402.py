@@ -59,7 +59,6 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import partial
-from numbers import Real
 from typing import Any
 
 import can
@@ -88,6 +87,9 @@ from hilctl.driver import (
     JointState,
     Transport,
     frame_bits,
+    param_error,
+    param_number,
+    param_per_joint,
 )
 from hilctl.errors import SafetyFault
 
@@ -254,26 +256,7 @@ KEYS = ("node_ids", "rated_torque_mNm", "max_torque_permille", "counts_per_rad",
         "counts_per_rad_per_s", "direction", "offset", "step_timeout_s")
 
 
-def _bad(key: str, value: Any, why: str) -> DriverError:
-    return DriverError(f"driver.params.{key}: {why} (got {value!r})")
-
-
-def _number(key: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value):
-        raise _bad(key, value, "expected a finite number")
-    return float(value)
-
-
-def _per_joint(params: Mapping, key: str, n: int, default: Any = None) -> list[float] | None:
-    """One number for every joint, or a list of n; None when absent and there is no default."""
-    if key not in params:
-        return None if default is None else [default] * n
-    value = params[key]
-    if isinstance(value, (list, tuple)):
-        if len(value) != n:
-            raise _bad(key, value, f"expected one value or a list of {n}, got {len(value)} values")
-        return [_number(key, x) for x in value]
-    return [_number(key, value)] * n
+_bad, _number, _per_joint = param_error, param_number, param_per_joint
 
 
 def _integers(key: str, raw: Any, values: list[float], lo: int, hi: int, what: str) -> tuple[int, ...]:

@@ -29,7 +29,6 @@ import logging
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from numbers import Real
 from typing import Any
 
 import can
@@ -45,6 +44,9 @@ from hilctl.driver import (
     JointState,
     Transport,
     frame_bits,
+    param_error,
+    param_number,
+    param_per_joint,
 )
 from hilctl.errors import SafetyFault
 
@@ -244,28 +246,15 @@ _COMMON_KEYS = {"variant", "command_ids", "p_max", "v_max", "t_max", "kp_max", "
 _VARIANT_KEYS = {"damiao": {"reply_ids"}, "classic": {"master_id", "reply_dlc"}}
 
 
-def _bad(key: str, value: Any, why: str) -> DriverError:
-    return DriverError(f"driver.params.{key}: {why} (got {value!r})")
-
-
-def _number(key: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value):
-        raise _bad(key, value, "expected a finite number")
-    return float(value)
+_bad, _number = param_error, param_number
 
 
 def _per_joint(params: Mapping, key: str, n: int, default: float | None = None) -> list[float]:
-    """One number for every joint, or a list of n."""
-    if key not in params:
-        if default is None:
-            raise DriverError(f"driver.params.{key}: required (one value or a list of {n})")
-        return [default] * n
-    value = params[key]
-    if isinstance(value, (list, tuple)):
-        if len(value) != n:
-            raise _bad(key, value, f"expected one value or a list of {n}, got {len(value)} values")
-        return [_number(key, x) for x in value]
-    return [_number(key, value)] * n
+    """One number for every joint, or a list of n; required when there is no default."""
+    values = param_per_joint(params, key, n, default)
+    if values is None:
+        raise DriverError(f"driver.params.{key}: required (one value or a list of {n})")
+    return values
 
 
 def _can_id(key: str, value: Any, top: int = 0x7FF) -> int:

@@ -12,8 +12,11 @@ Drivers are discovered through the entry-point group `hilctl.drivers` (name → 
 from __future__ import annotations
 
 import abc
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import metadata
+from numbers import Real
 from typing import Any, ClassVar, Protocol
 
 import can
@@ -34,6 +37,29 @@ def frame_bits(n_bytes: int, worst_case: bool = True) -> int:
 
 class DriverError(HilctlError):
     """A driver's configuration is invalid, or the arm refused to come up."""
+
+
+def param_error(key: str, value: Any, why: str) -> DriverError:
+    """The one-line error of a bad driver parameter, naming its profile key and value."""
+    return DriverError(f"driver.params.{key}: {why} (got {value!r})")
+
+
+def param_number(key: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value):
+        raise param_error(key, value, "expected a finite number")
+    return float(value)
+
+
+def param_per_joint(params: Mapping, key: str, n: int, default: Any = None) -> list[float] | None:
+    """One number for every joint, or a list of n; None when absent and there is no default."""
+    if key not in params:
+        return None if default is None else [default] * n
+    value = params[key]
+    if isinstance(value, (list, tuple)):
+        if len(value) != n:
+            raise param_error(key, value, f"expected one value or a list of {n}, got {len(value)} values")
+        return [param_number(key, x) for x in value]
+    return [param_number(key, value)] * n
 
 
 class DecodeError(Exception):
