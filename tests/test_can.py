@@ -19,6 +19,7 @@ from hilctl.errors import ProfileError
 from hilctl.experiment import Experiment
 from hilctl.log import read_log
 from hilctl.profile import load_profile
+from hilctl.report import analyse
 
 HILCTL = Path(sys.executable).with_name("hilctl")
 DISABLE = bytes.fromhex("fffffffffffffffd")
@@ -57,6 +58,10 @@ def test_the_emulated_arm_tracks_over_the_virtual_bus(tmp_path, profile):
     dirs = {f["dir"] for f in frames(result.log_path)}
     assert dirs == {"tx", "rx"} and log.frames >= 12 * len(log.k)
     assert log.metadata["driver"] == {"canbus": "mit", "canbus-cia402": "cia402"}[profile]
+    # The report of a CAN log has the loop's timing, from /hil/timing, matching the run's own summary.
+    timing = analyse(log).to_json()["timing"]
+    assert timing["cycles"] == len(log.k) and timing["missed"] <= missed  # a skip after the last cycle is not logged
+    assert timing["max"] == pytest.approx(result.outcome.timing["max"])
     assert result.replies.success_rate > 0.98
 
 
