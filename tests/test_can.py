@@ -37,7 +37,7 @@ def frames(path: Path) -> list[dict]:
 
 @pytest.mark.parametrize("profile", ["canbus", "canbus-cia402"])
 def test_the_emulated_arm_tracks_over_the_virtual_bus(tmp_path, profile):
-    """400 Hz for 3 s: every scheduled cycle is logged once (exact count, none skipped), the arm follows
+    """400 Hz for 3 s: every cycle that ran is logged exactly once (skipped periods counted), the arm follows
     the blended reference within 15 mrad on every joint, and nothing sits at the torque limit.
 
     15 mrad: the wrists carry ~0.02 N·m, four steps of the motors' 12-bit torque code (4.9 mN·m), so
