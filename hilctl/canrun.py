@@ -69,9 +69,7 @@ class EmulatedCanPlant(CanPlant):
         self.arm = arm
 
     def truth(self):
-        with self.arm._lock:
-            q, v, d = self.arm.plant.truth()
-            return q - self.arm._zero, v.copy(), d.copy()
+        return self.arm.truth()
 
 
 class ServedArm:

@@ -263,8 +263,9 @@ def emulate(
     import time
 
     from hilctl.canrun import serve
+    from hilctl.profile import load_profile
 
-    lp = load_profile_for_cli(profile, set_)
+    lp = load_profile(profile, set_ or [])
     signal.signal(signal.SIGTERM, _terminate)
     with serve(lp, interface, channel) as server:
         console.print(f"emulating {lp.profile.driver.name} arm of profile {lp.source.stem} on "
@@ -274,12 +275,6 @@ def emulate(
                 time.sleep(0.2)
         except KeyboardInterrupt:
             console.print(f"stopped; handled {server.handled} frames, {server.errors} errors", highlight=False)
-
-
-def load_profile_for_cli(profile: str, set_: list[str] | None):
-    from hilctl.profile import load_profile
-
-    return load_profile(profile, set_ or [])
 
 
 @app.command()

@@ -93,6 +93,12 @@ class EmulatedArm:
 
     # --- emulator side ---
 
+    def truth(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q, q̇, d) of the simulated arm now, in the motors' zero (for the host's ground truth)."""
+        with self._lock:
+            q, v, d = self.plant.truth()
+            return q - self._zero, v.copy(), d.copy()
+
     def now(self) -> float:
         return time.monotonic() - self._t0
 

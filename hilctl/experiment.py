@@ -253,6 +253,7 @@ class Experiment:
             self.close()  # nothing was enabled yet; release the bus and the emulated arm
             raise
         notes: list[str] = []
+        outcome: LoopOutcome | None = None
         switch_interval = sys.getswitchinterval()
         try:
             if self.on_can:
@@ -276,7 +277,8 @@ class Experiment:
                 untune()
                 sys.setswitchinterval(switch_interval)
                 counts = self.session.transport.counts
-                log.event(self.n_cycles * self.dt, "info", "replies",
+                stopped_at = 0.0 if outcome is None else outcome.cycles * self.dt
+                log.event(stopped_at, "info", "replies",
                           f"expected {counts.expected}, missing {counts.missing}, late {counts.late}, "
                           f"malformed {counts.malformed}, foreign {counts.foreign}, "
                           f"send retries {counts.send_retries}")

@@ -101,6 +101,19 @@ class CanTransport:
             if self.sink is not None:
                 self.sink(self.now(), "tx", msg)
 
+    def _take(self, msg: can.Message, driver: Driver) -> tuple[int, JointState] | None:
+        """Log a received frame and decode it; malformed and foreign frames are counted, not returned."""
+        if self.sink is not None:
+            self.sink(self.now(), "rx", msg)
+        try:
+            decoded = driver.decode(msg)
+        except DecodeError:
+            self.counts.malformed += 1
+            return None
+        if decoded is None:
+            self.counts.foreign += 1
+        return decoded
+
     def collect(self, driver: Driver, expected: int, timeout_s: float) -> dict[int, JointState]:
         """Replies until `expected` joints have answered or the deadline passes (whichever first)."""
         deadline = time.monotonic() + timeout_s
@@ -114,15 +127,8 @@ class CanTransport:
                 msg = self._rx.get(timeout=remaining)
             except queue.Empty:
                 break
-            if self.sink is not None:
-                self.sink(self.now(), "rx", msg)
-            try:
-                decoded = driver.decode(msg)
-            except DecodeError:
-                counts.malformed += 1
-                continue
+            decoded = self._take(msg, driver)
             if decoded is None:
-                counts.foreign += 1
                 continue
             joint, state = decoded
             if joint in states:
@@ -142,12 +148,7 @@ class CanTransport:
                 msg = self._rx.get_nowait()
             except queue.Empty:
                 return stale
-            if self.sink is not None:
-                self.sink(self.now(), "rx", msg)
-            try:
-                stale += driver.decode(msg) is not None
-            except DecodeError:
-                self.counts.malformed += 1
+            stale += self._take(msg, driver) is not None
 
     def canopen_network(self):
         """A canopen Network on this bus, sharing this transport's reader thread (one Notifier per bus)."""
