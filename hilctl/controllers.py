@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from hilctl.jit import kernel
+
 
 def sig(x: np.ndarray, r: float) -> np.ndarray:
     """sig(x)^r = |x|^r·sign(x)."""
@@ -92,19 +94,47 @@ class Controller:
 
 
 class Nftsmc(Controller):
-    """τ = M0(q̂)[q̈_d + ψ⁻¹∘(φ∘ė + R(s)) − â] + n0(q̂, q̂̇)."""
+    """τ = M0(q̂)[q̈_d + ψ⁻¹∘(φ∘ė + R(s)) − â] + n0(q̂, q̂̇).
+
+    `surface` and `reaching` state the law; `nftsmc_command` is the same arithmetic compiled, which
+    tests check against them."""
 
     def __init__(self, model, name: str, surface: Surface, reaching):
         super().__init__(model)
         self.name, self.surface, self.reaching = name, surface, reaching
+        sf = surface
+        if isinstance(reaching, ImprovedReaching):
+            law = (1.0, reaching.epsilon, reaching.k, reaching.gain_rate, reaching.eta, reaching.boundary)
+        else:
+            law = (0.0, reaching.epsilon, reaching.k, 0.0, 0.0, 0.0)
+        self._gains = np.array((sf.p1, sf.r1, sf.p2, sf.r2, sf.p3) + law)
 
     def compute(self, q_d, qd_d, qdd_d, q_hat, qd_hat, a_hat):
-        e = q_d - q_hat
-        ed = qd_d - qd_hat
-        sf = self.surface
-        s = sf.s(e, ed)
-        qdd_cmd = qdd_d + (sf.phi(e) * ed + self.reaching(s)) / sf.psi(ed) - a_hat
+        out = np.empty((3, q_d.size))
+        nftsmc_command(q_d, qd_d, qdd_d, q_hat, qd_hat, a_hat, self._gains, out)
+        e, s, qdd_cmd = out
         return self.torque(q_hat, qd_hat, qdd_cmd), e, s
+
+
+@kernel
+def nftsmc_command(q_d, qd_d, qdd_d, q_hat, qd_hat, a_hat, gains, out):
+    """out = (e, s, q̈_cmd) of the NFTSMC law; gains = (p1, r1, p2, r2, p3, improved, ε, k, ϵ, η, Φ)."""
+    p1, r1, p2, r2, p3, improved, epsilon, k, rate, eta, boundary = gains
+    for j in range(q_d.size):
+        e = q_d[j] - q_hat[j]
+        ed = qd_d[j] - qd_hat[j]
+        ae, aed = abs(e), abs(ed)
+        s = e + p1 * ae**r1 * np.sign(e) + p2 * aed**r2 * np.sign(ed) + p3 * ed
+        phi = 1.0 + p1 * r1 * ae ** (r1 - 1.0)
+        psi = p2 * r2 * aed ** (r2 - 1.0) + p3
+        if improved:
+            a = abs(s)
+            gain = np.exp(np.tanh(rate * a)) / (eta + (1.0 - eta) * np.exp(-a))
+            reach = epsilon * gain * min(max(s / boundary, -1.0), 1.0) + k * s
+        else:
+            reach = epsilon * np.sign(s) + k * s
+        out[0, j], out[1, j] = e, s
+        out[2, j] = qdd_d[j] + (phi * ed + reach) / psi - a_hat[j]
 
 
 class ComputedTorquePD(Controller):

@@ -8,16 +8,20 @@ import numpy as np
 _PAPER_A = np.array([1.0, 0.4, 1.0, 0.2, 1.0, 0.4])
 _PAPER_W = np.array([1.0, np.pi, 1.0, 2 * np.pi, 1.0, 2 * np.pi])
 _PAPER_B = np.array([1.0, 0.0, 1.0, 0.0, 1.0, 0.0])
+_PAPER_DECAY = 10.0
 
 
 def paper(t: float) -> np.ndarray:
     """The six-joint disturbance of the paper's section 5 (N·m):
     [sin t + e^(−10t), 0.4 sin πt, sin t + e^(−10t), 0.2 sin 2πt, sin t + e^(−10t), 0.4 sin 2πt]."""
-    return _PAPER_A * np.sin(_PAPER_W * t) + _PAPER_B * np.exp(-10.0 * t)
+    return _PAPER_A * np.sin(_PAPER_W * t) + _PAPER_B * np.exp(-_PAPER_DECAY * t)
 
 
 class Disturbance:
-    """`kind` 'paper' (needs six joints), 'constant' (`values`) or 'none', times `scale`."""
+    """`kind` 'paper' (needs six joints), 'constant' (`values`) or 'none', times `scale`.
+
+    Every kind is d(t) = scale·(A·sin(ω t) + B·e^(−λ t) + C) per joint; `terms` gives (A, ω, B, C) and λ,
+    which the simulated arm's compiled integrator evaluates itself."""
 
     KINDS = ("none", "paper", "constant")
 
@@ -28,11 +32,14 @@ class Disturbance:
             raise ValueError(f"the paper's disturbance is defined for 6 joints, the robot has {n}")
         self.kind = kind
         self.scale = float(scale)
-        self._constant = np.zeros(n) if values is None else np.asarray(values, dtype=float)
+        self.terms = np.zeros((4, n))
+        self.decay = 0.0
+        if kind == "paper":
+            self.terms[0], self.terms[1], self.terms[2] = _PAPER_A, _PAPER_W, _PAPER_B
+            self.decay = _PAPER_DECAY
+        elif kind == "constant":
+            self.terms[3] = 0.0 if values is None else np.asarray(values, dtype=float)
 
     def __call__(self, t: float) -> np.ndarray:
-        if self.kind == "paper":
-            return self.scale * paper(t)
-        if self.kind == "constant":
-            return self.scale * self._constant
-        return np.zeros_like(self._constant)
+        a, w, b, c = self.terms
+        return self.scale * (a * np.sin(w * t) + b * np.exp(-self.decay * t) + c)

@@ -83,19 +83,19 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
                 # one before on a bus, whose replies carry the state from before the command they answer.
                 obs.update(y, plant.measured_under)
             t_ctrl = perf()
-            q_d, qd_d, qdd_d = traj.sample(t)
+            ref = traj.sample(t)
+            q_d, qd_d, qdd_d = ref
             tau_c, e, s = ctrl.compute(q_d, qd_d, qdd_d, obs.q, obs.qd, obs.a)
             t_shape = perf()
             sup.check(y, obs.qd, e)
             tau = shaper.shape(tau_c, y, obs.qd)
             t_write = perf()
-            row[0], row[1], row[2], row[3] = q_d, qd_d, qdd_d, y
-            row[4], row[5], row[6], row[7] = obs.q, obs.qd, obs.a, parts.inertia_times(obs.q, obs.a)
+            # Rows in CYCLE_FIELDS order: references, measurement, estimates, M0·â, e, s, τ_c, τ, truth.
+            row[0:3], row[3], row[4:7], row[7] = ref, y, obs.state, parts.inertia_times(obs.q, obs.a)
             row[8], row[9], row[10], row[11] = e, s, tau_c, tau
             if truth:
-                q_true, qd_true, d_true = plant.truth()
-                row[12], row[13], row[14] = q_true, qd_true, d_true
-                stats.add(t, q_d - q_true, tau)
+                row[12:15] = plant.truth()
+                stats.add(t, q_d - row[12], tau)
             else:
                 stats.add(t, e, tau)
             log.write_cycle(k, t, row)

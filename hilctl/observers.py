@@ -14,6 +14,8 @@ from typing import Protocol
 import numpy as np
 import pinocchio as pin
 
+from hilctl.jit import kernel
+
 
 class Dynamics(Protocol):
     n: int
@@ -72,9 +74,9 @@ class Observer:
     name = "observer"
 
     def __init__(self, n: int):
-        self.q = np.zeros(n)
-        self.qd = np.zeros(n)
-        self.a = np.zeros(n)
+        self.x = np.zeros(3 * n)  # [q̂, q̂̇, â], updated in place; `state` and q, qd, a are views of it
+        self.state = self.x.reshape(3, n)
+        self.q, self.qd, self.a = self.state
 
     def reset(self, y0: np.ndarray) -> None:
         """Start from the measured pose at rest, so nothing jumps on (re)activation."""
@@ -113,20 +115,31 @@ class HanESO(Observer):
         self.alpha1, self.alpha2, self.delta = alpha1, alpha2, delta
 
     def update(self, y, tau_prev):
-        dt = self.dt
-        b1, b2, b3 = self.beta
-        qdd = self.dyn.accel(self.q, self.qd, tau_prev) + self.a
-        self.q += dt * self.qd + 0.5 * dt * dt * qdd
-        self.qd += dt * qdd
-        err = self.q - y
-        self.q -= dt * b1 * err
-        self.qd -= dt * b2 * fal(err, self.alpha1, self.delta)
-        self.a -= dt * b3 * fal(err, self.alpha2, self.delta)
+        acc = self.dyn.accel(self.q, self.qd, tau_prev)
+        han_eso_step(self.state, acc, np.asarray(y, float), self.dt, *self.beta, self.alpha1, self.alpha2, self.delta)
+
+
+@kernel
+def han_eso_step(state, acc, y, dt, b1, b2, b3, alpha1, alpha2, delta):
+    """Predict with the nominal model plus â over dt, then correct through fal of the error (`fal` in NumPy)."""
+    for j in range(y.size):
+        qdd = acc[j] + state[2, j]
+        q = state[0, j] + dt * state[1, j] + 0.5 * dt * dt * qdd
+        err = q - y[j]
+        state[0, j] = q - dt * b1 * err
+        state[1, j] += dt * qdd - dt * b2 * _fal(err, alpha1, delta)
+        state[2, j] -= dt * b3 * _fal(err, alpha2, delta)
+
+
+@kernel
+def _fal(x, alpha, delta):
+    return x / delta ** (1.0 - alpha) if abs(x) <= delta else np.sign(x) * abs(x) ** alpha
 
 
 class EkfEso(Observer):
     """Extended Kalman filter over x = [q, q̇, a] (3n states, coupled through the nominal dynamics'
-    Jacobian), a modelled as a random walk driven by white jerk noise; Joseph-form covariance update."""
+    Jacobian), a modelled as a random walk driven by white jerk noise; Joseph-form covariance update.
+    The arithmetic is `ekf_step`, compiled; `tests/test_math.py` checks it against a textbook filter."""
 
     name = "ekf-eso"
 
@@ -137,44 +150,105 @@ class EkfEso(Observer):
         self.dyn, self.dt, self.n = dynamics, dt, n
         q3 = jerk_noise_q(jerk_density(omega0, measurement_std, dt), dt)
         self.Q = np.kron(q3, np.eye(n))
-        self.R = measurement_std**2 * np.eye(n)
+        self.r = measurement_std**2  # R = r·I
         self.P0 = np.diag(np.repeat(np.square(initial_std), n))
         self.P = self.P0.copy()
-        self._I, self._I3 = np.eye(n), np.eye(3 * n)
-        # F's blocks that do not depend on the state are set once; update() fills the four that do.
-        self.F = np.eye(3 * n)
-        self.F[:n, 2 * n:] = 0.5 * dt * dt * self._I
-        self.F[n:2 * n, 2 * n:] = dt * self._I
+        # Fᵀ's blocks that do not depend on the state are set once; the kernel fills the four that do.
+        self.Ft = np.eye(3 * n)
+        self.Ft[2 * n:, :n] = 0.5 * dt * dt * np.eye(n)
+        self.Ft[2 * n:, n:2 * n] = dt * np.eye(n)
+        self._work = (np.zeros((3 * n, 3 * n)), np.zeros((3 * n, 3 * n)), np.zeros((n, 3 * n)), np.zeros((n, n)))
 
     def reset(self, y0):
         super().reset(y0)
         self.P[:] = self.P0
 
     def update(self, y, tau_prev):
-        n, dt, F = self.n, self.dt, self.F
-        q, v, a = self.q, self.qd, self.a
-        acc, j_q, j_v = self.dyn.accel_derivatives(q, v, tau_prev)
-        qdd = acc + a
-        # x⁻ = f(x): constant-acceleration step over dt; F is its exact Jacobian.
-        q += dt * v + 0.5 * dt * dt * qdd
-        v += dt * qdd
-        half, eye = 0.5 * dt * dt, self._I
-        F[:n, :n] = eye + half * j_q
-        F[:n, n:2 * n] = dt * eye + half * j_v
-        F[n:2 * n, :n] = dt * j_q
-        F[n:2 * n, n:2 * n] = eye + dt * j_v
-        P = F @ self.P @ F.T + self.Q
-        # H = [I 0 0]: P Hᵀ is P's first n columns, H P Hᵀ its top-left block.
-        PHt = P[:, :n]
-        K = np.linalg.solve(PHt[:n] + self.R, PHt.T).T
-        innovation = y - q
-        correction = K @ innovation
-        q += correction[:n]
-        v += correction[n:2 * n]
-        a += correction[2 * n:]
-        IKH = self._I3.copy()
-        IKH[:, :n] -= K
-        self.P = IKH @ P @ IKH.T + K @ self.R @ K.T
+        acc, j_q, j_v = self.dyn.accel_derivatives(self.q, self.qd, tau_prev)
+        ekf_step(self.x, self.P, acc, j_q, j_v, np.asarray(y, float), self.Q, self.r, self.dt, self.Ft, *self._work)
+
+
+@kernel
+def ekf_step(x, P, acc, j_q, j_v, y, Q, r, dt, Ft, FP, Pm, Kt, L):
+    """One EKF-ESO step in place: predict x and P with f and its Jacobian F, correct with y.
+
+    f is the constant-acceleration step q⁺ = q + dt·q̇ + ½dt²(q̈0 + a), q̇⁺ = q̇ + dt(q̈0 + a), a⁺ = a, so
+    F = [[I + ½dt²J_q, dt·I + ½dt²J_v, ½dt²I], [dt·J_q, I + dt·J_v, dt·I], [0, 0, I]]. With H = [I 0 0]
+    and R = r·I, P Hᵀ is P's first n columns and every product with K is 3n×n×3n, not (3n)³.
+    """
+    n, m = y.size, x.size
+    h = 0.5 * dt * dt
+    for i in range(n):
+        qdd = acc[i] + x[2 * n + i]
+        x[i] += dt * x[n + i] + h * qdd
+        x[n + i] += dt * qdd
+    # Ft = Fᵀ: the products below then run along rows only, with no reductions, which the compiler
+    # vectorises without reordering any sum.
+    for i in range(n):
+        for j in range(n):
+            d = 1.0 if i == j else 0.0
+            Ft[j, i] = d + h * j_q[i, j]
+            Ft[n + j, i] = dt * d + h * j_v[i, j]
+            Ft[j, n + i] = dt * j_q[i, j]
+            Ft[n + j, n + i] = d + dt * j_v[i, j]
+    # P⁻ = F P Fᵀ + Q, as FP = F·P, then P⁻ = FP·Fᵀ + Q; F's last n rows are those of the identity.
+    for i in range(2 * n):
+        for j in range(m):
+            FP[i, j] = 0.0
+        for k in range(m):
+            f = Ft[k, i]
+            if f != 0.0:
+                for j in range(m):
+                    FP[i, j] += f * P[k, j]
+    for i in range(2 * n, m):
+        for j in range(m):
+            FP[i, j] = P[i, j]
+    for i in range(m):
+        for j in range(2 * n):
+            Pm[i, j] = Q[i, j]
+        for k in range(m):
+            f = FP[i, k]
+            for j in range(2 * n):
+                Pm[i, j] += f * Ft[k, j]
+        for j in range(2 * n, m):
+            Pm[i, j] = FP[i, j] + Q[i, j]
+    # K = P⁻Hᵀ S⁻¹ with S = P⁻[:n, :n] + r·I = L·Lᵀ (Cholesky): solve S·K[c, :]ᵀ = P⁻[:n, c] for each c.
+    for i in range(n):
+        for j in range(i + 1):
+            s = Pm[i, j] + (r if i == j else 0.0)
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = np.sqrt(s) if i == j else s / L[j, j]
+    for c in range(m):
+        for i in range(n):  # forward: L·z = P⁻[:n, c]
+            s = Pm[i, c]
+            for k in range(i):
+                s -= L[i, k] * Kt[k, c]
+            Kt[i, c] = s / L[i, i]
+        for i in range(n - 1, -1, -1):  # back: Lᵀ·k = z
+            s = Kt[i, c]
+            for k in range(i + 1, n):
+                s -= L[k, i] * Kt[k, c]
+            Kt[i, c] = s / L[i, i]
+    innovation = y - x[:n]
+    for k in range(n):
+        for j in range(m):
+            x[j] += innovation[k] * Kt[k, j]
+    # Joseph form P = (I − KH) P⁻ (I − KH)ᵀ + r·K·Kᵀ: FP = P⁻ − K·P⁻[:n, :], then P = FP − FP[:, :n]·Kᵀ + r·K·Kᵀ.
+    for i in range(m):
+        for j in range(m):
+            FP[i, j] = Pm[i, j]
+        for k in range(n):
+            f = Kt[k, i]
+            for j in range(m):
+                FP[i, j] -= f * Pm[k, j]
+    for i in range(m):
+        for j in range(m):
+            P[i, j] = FP[i, j]
+        for k in range(n):
+            f = r * Kt[k, i] - FP[i, k]
+            for j in range(m):
+                P[i, j] += f * Kt[k, j]
 
 
 def steady_state_gain(dt: float, q3: np.ndarray, r: float, max_doublings: int = 64) -> np.ndarray:
@@ -211,12 +285,18 @@ class KfEso(Observer):
         self.gain = steady_state_gain(dt, q3, measurement_std**2)
 
     def update(self, y, tau_prev):
-        dt = self.dt
-        qdd = self.dyn.accel(self.q, self.qd, tau_prev) + self.a
-        self.q += dt * self.qd + 0.5 * dt * dt * qdd
-        self.qd += dt * qdd
-        innovation = y - self.q
-        g1, g2, g3 = self.gain
-        self.q += g1 * innovation
-        self.qd += g2 * innovation
-        self.a += g3 * innovation
+        acc = self.dyn.accel(self.q, self.qd, tau_prev)
+        kf_eso_step(self.state, acc, np.asarray(y, float), self.dt, self.gain)
+
+
+@kernel
+def kf_eso_step(state, acc, y, dt, gain):
+    """Predict with the nominal model plus â over dt, correct with the constant gain."""
+    for j in range(y.size):
+        qdd = acc[j] + state[2, j]
+        q = state[0, j] + dt * state[1, j] + 0.5 * dt * dt * qdd
+        v = state[1, j] + dt * qdd
+        innovation = y[j] - q
+        state[0, j] = q + gain[0] * innovation
+        state[1, j] = v + gain[1] * innovation
+        state[2, j] += gain[2] * innovation

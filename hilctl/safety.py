@@ -9,34 +9,59 @@ from __future__ import annotations
 import numpy as np
 
 from hilctl.errors import SafetyFault
+from hilctl.jit import kernel
 
 
 class Shaper:
+    """The shaping is `shape_torque`, compiled; every call returns a new array."""
+
     def __init__(self, tau_max, q_min, q_max, v_max, dt: float, rate_limit: float | None = None):
         self.tau_max = np.asarray(tau_max, float)
         self.q_min, self.q_max, self.v_max = (np.asarray(x, float) for x in (q_min, q_max, v_max))
-        self.max_step = None if rate_limit is None else rate_limit * dt
+        self.max_step = np.inf if rate_limit is None else rate_limit * dt
         self.prev = np.zeros_like(self.tau_max)
 
     def reset(self, tau: np.ndarray | None = None) -> None:
         self.prev[:] = 0.0 if tau is None else tau
 
     def shape(self, tau_raw: np.ndarray, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
-        if not np.all(np.isfinite(tau_raw)):
-            bad = [i + 1 for i in np.flatnonzero(~np.isfinite(tau_raw))]
-            raise SafetyFault(f"non-finite controller torque on joint(s) {bad}")
-        tau = np.clip(tau_raw, -self.tau_max, self.tau_max)
-        push_down = (q >= self.q_max) | (qd > self.v_max)
-        push_up = (q <= self.q_min) | (qd < -self.v_max)
-        tau = np.where(push_down, np.minimum(tau, 0.0), tau)
-        tau = np.where(push_up, np.maximum(tau, 0.0), tau)
-        if self.max_step is not None:
-            tau = np.clip(tau, self.prev - self.max_step, self.prev + self.max_step)
-            # The rate limit must not keep pushing outward at a limit: cutting toward zero is always allowed.
-            tau = np.where(push_down, np.minimum(tau, 0.0), tau)
-            tau = np.where(push_up, np.maximum(tau, 0.0), tau)
-        self.prev[:] = tau
+        tau = np.empty_like(self.prev)
+        bad = shape_torque(tau_raw, q, qd, self.tau_max, self.q_min, self.q_max, self.v_max, self.max_step,
+                           self.prev, tau)
+        if bad:
+            joints = [i + 1 for i in np.flatnonzero(~np.isfinite(tau_raw))]
+            raise SafetyFault(f"non-finite controller torque on joint(s) {joints}")
         return tau
+
+
+@kernel
+def shape_torque(tau_raw, q, qd, tau_max, q_min, q_max, v_max, max_step, prev, out):
+    """Into `out` (and `prev`), the shaped torque; returns True, and changes nothing, if any τ is not finite.
+
+    Per joint: clip to ±τ_max; at or past a position limit, or over the velocity limit, only torque
+    pushing back into range passes; then the rate limit |τ − τ_prev| ≤ max_step, after which the push-back
+    rule is applied again, since cutting toward zero is always allowed and must not be rate-limited outward.
+    """
+    for j in range(tau_raw.size):
+        if not np.isfinite(tau_raw[j]):
+            return True
+    for j in range(tau_raw.size):
+        down = q[j] >= q_max[j] or qd[j] > v_max[j]
+        up = q[j] <= q_min[j] or qd[j] < -v_max[j]
+        tau = _push_back(min(max(tau_raw[j], -tau_max[j]), tau_max[j]), down, up)
+        tau = _push_back(min(max(tau, prev[j] - max_step), prev[j] + max_step), down, up)
+        out[j] = tau
+        prev[j] = tau
+    return False
+
+
+@kernel
+def _push_back(tau, down, up):
+    if down:
+        tau = min(tau, 0.0)
+    if up:
+        tau = max(tau, 0.0)
+    return tau
 
 
 class Supervisor:
@@ -65,8 +90,12 @@ class Supervisor:
             raise SafetyFault(f"no feedback from joint {j + 1} for {int(stale[j])} cycles")
 
     def check(self, q: np.ndarray, qd: np.ndarray, e: np.ndarray) -> None:
+        max_error = np.inf if self.max_error is None else self.max_error
+        if first_violation(q, qd, e, self.q_lo, self.q_hi, self.v_hi, max_error) < 0:
+            return
+        # Rare: find the words in plain NumPy. NaN compares false with every limit, so it goes first.
         for name, x in (("position", q), ("velocity", qd), ("tracking error", e)):
-            if not np.all(np.isfinite(x)):  # NaN compares false with every limit: catch it first
+            if not np.all(np.isfinite(x)):
                 j = int(np.flatnonzero(~np.isfinite(x))[0])
                 raise SafetyFault(f"joint {j + 1} {name} is not finite ({x[j]})")
         if np.any((q < self.q_lo) | (q > self.q_hi)):
@@ -75,6 +104,16 @@ class Supervisor:
         if np.any(np.abs(qd) > self.v_hi):
             j = int(np.flatnonzero(np.abs(qd) > self.v_hi)[0])
             raise SafetyFault(f"joint {j + 1} velocity {qd[j]:.3f} rad/s over its limit")
-        if self.max_error is not None and np.any(np.abs(e) > self.max_error):
-            j = int(np.argmax(np.abs(e)))
-            raise SafetyFault(f"joint {j + 1} tracking error {e[j]:.4f} rad over {self.max_error} rad")
+        j = int(np.argmax(np.abs(e)))
+        raise SafetyFault(f"joint {j + 1} tracking error {e[j]:.4f} rad over {self.max_error} rad")
+
+
+@kernel
+def first_violation(q, qd, e, q_lo, q_hi, v_hi, max_error):
+    """The first joint that is not finite or past a limit, else −1."""
+    for j in range(q.size):
+        if not (np.isfinite(q[j]) and np.isfinite(qd[j]) and np.isfinite(e[j])):
+            return j
+        if q[j] < q_lo[j] or q[j] > q_hi[j] or abs(qd[j]) > v_hi[j] or abs(e[j]) > max_error:
+            return j
+    return -1

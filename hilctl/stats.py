@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hilctl.jit import kernel
+
 
 @dataclass
 class JointSummary:
@@ -26,18 +28,12 @@ class RunStats:
         self.sum_abs_e_after = np.zeros(n)
         self.sum_tau2 = np.zeros(n)
         self.peak_tau = np.zeros(n)
-        self._abs = np.zeros(n)
 
     def add(self, t: float, e: np.ndarray, tau: np.ndarray) -> None:
         self.count += 1
-        self.sum_e2 += e * e
-        np.abs(e, out=self._abs)
-        np.maximum(self.max_e, self._abs, out=self.max_e)
-        if t >= self.transient_s:
-            self.count_after += 1
-            self.sum_abs_e_after += self._abs
-        self.sum_tau2 += tau * tau
-        np.maximum(self.peak_tau, np.abs(tau), out=self.peak_tau)
+        after = t >= self.transient_s
+        self.count_after += after
+        accumulate(e, tau, after, self.sum_e2, self.max_e, self.sum_abs_e_after, self.sum_tau2, self.peak_tau)
 
     def summary(self) -> JointSummary:
         n = max(self.count, 1)
@@ -49,3 +45,14 @@ class RunStats:
             rms_tau=np.sqrt(self.sum_tau2 / n),
             peak_tau=self.peak_tau.copy(),
         )
+
+
+@kernel
+def accumulate(e, tau, after, sum_e2, max_e, sum_abs_e_after, sum_tau2, peak_tau):
+    for j in range(e.size):
+        sum_e2[j] += e[j] * e[j]
+        max_e[j] = max(max_e[j], abs(e[j]))
+        if after:
+            sum_abs_e_after[j] += abs(e[j])
+        sum_tau2[j] += tau[j] * tau[j]
+        peak_tau[j] = max(peak_tau[j], abs(tau[j]))

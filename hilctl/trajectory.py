@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hilctl.jit import kernel
+
 
 class Sine:
     """q_d = offset + amplitude·sin(ω t + phase) per joint; the paper's reference is amplitude 1, ω 1 rad/s."""
@@ -14,13 +16,21 @@ class Sine:
         self.phase = np.asarray(phase, dtype=float)
         self.offset = np.asarray(offset, dtype=float)
 
-    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        arg = self.omega * t + self.phase
+    def sample(self, t: float) -> np.ndarray:
+        """Rows q_d, q̇_d, q̈_d."""
+        out = np.empty((3, self.amplitude.size))
+        sample_sine(t, self.amplitude, self.omega, self.phase, self.offset, out)
+        return out
+
+
+@kernel
+def sample_sine(t, amplitude, omega, phase, offset, out):
+    for j in range(out.shape[1]):
+        arg = omega[j] * t + phase[j]
         sin, cos = np.sin(arg), np.cos(arg)
-        q = self.offset + self.amplitude * sin
-        qd = self.amplitude * self.omega * cos
-        qdd = -self.amplitude * self.omega**2 * sin
-        return q, qd, qdd
+        out[0, j] = offset[j] + amplitude[j] * sin
+        out[1, j] = amplitude[j] * omega[j] * cos
+        out[2, j] = -amplitude[j] * omega[j] ** 2 * sin
 
 
 class BlendFromPose:

@@ -1,0 +1,20 @@
+"""Compilation of the per-cycle kernels with Numba.
+
+A control cycle is a few dozen operations on 6-vectors and one 18×18 covariance. Done as NumPy calls,
+each costs about a microsecond of dispatch for nanoseconds of arithmetic; compiled, a whole step
+costs about what one NumPy call did. Kernels are plain functions of arrays and floats, written as
+loops, and every one has a NumPy form in the tests that it must match.
+
+cache=True keeps the machine code next to the module (or in the user's cache when that is read-only),
+so only the first run after an install pays for compilation. nogil lets the log writer run on the
+other core while a kernel computes. error_model="numpy": a division by zero gives inf/NaN, which the
+supervisor catches, rather than an exception thrown from inside the cycle.
+"""
+
+from __future__ import annotations
+
+import numba
+
+
+def kernel(fn):
+    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
