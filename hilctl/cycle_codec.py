@@ -102,15 +102,19 @@ class CycleLayout:
         self._fixed = np.flatnonzero(~is_data)  # tag and length bytes: the same in every message
         self._k = np.arange(self.k_at, self.k_at + 8)
         self._t = np.arange(self.t_at, self.t_at + 8)
-        self._buffer = self.template.copy()
+
+    def encode_block(self, k: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarray:
+        """Messages (B, size) uint8 of cycles k (B,), t (B,), values float64 (B, len(fields), n)."""
+        count = len(k)
+        raw = np.broadcast_to(self.template, (count, self.size)).copy()
+        raw[:, self._k] = np.asarray(k, "<i8").reshape(count, 1).view(np.uint8)
+        raw[:, self._t] = np.asarray(t, "<f8").reshape(count, 1).view(np.uint8)
+        raw[:, self._values] = np.ascontiguousarray(values, "<f8").reshape(count, -1).view(np.uint8)
+        return raw
 
     def encode(self, k: int, t: float, values: np.ndarray) -> bytes:
-        """values: float64 array (len(fields), n)."""
-        buf = self._buffer
-        buf[self._k] = np.frombuffer(np.int64(k).tobytes(), np.uint8)
-        buf[self._t] = np.frombuffer(np.float64(t).tobytes(), np.uint8)
-        buf[self._values] = np.ascontiguousarray(values, "<f8").reshape(-1).view(np.uint8)
-        return buf.tobytes()
+        """One message; values float64 (len(fields), n)."""
+        return self.encode_block(np.array([k]), np.array([t]), np.asarray(values)[None]).tobytes()
 
     def decode(self, payloads: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """(k, t, values (N, fields, n)) of messages in this layout, or None if any message is not."""

@@ -27,7 +27,6 @@ from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message, Metadata, Schema, Statistics
 from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
-from mcap.writer import CompressionType, Writer
 
 from hilctl import __version__
 from hilctl.cycle_codec import (
@@ -40,6 +39,7 @@ from hilctl.cycle_codec import (
     message_class,
 )
 from hilctl.errors import LogError
+from hilctl.mcap_writer import BlockWriter
 
 CYCLE_TOPIC, EVENT_TOPIC, METADATA_NAME = "/hil/cycle", "/hil/events", "hilctl"
 EVENT_KINDS = ("start", "stop", "fault", "info")
@@ -47,6 +47,7 @@ EVENT_KINDS = ("start", "stop", "fault", "info")
 CHUNK_SIZE = 256 * 1024  # small chunks bound what a killed run loses: the chunk being filled
 MAX_QUEUED = 60_000  # ~1 min at 1 kHz of backlog (~60 MB); past this a real-time run drops and counts
 POLL_S = 0.002  # writer thread's idle poll; adds at most this to close()
+BLOCK = 1024  # most cycles encoded in one block
 _MAGIC = b"\x89MCAP0\r\n"
 
 def _schema(title: str, description: str, props: dict) -> bytes:
@@ -117,7 +118,7 @@ class RunLog:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "wb")  # closed by the writer thread
             self.start_ns = time.time_ns()
-            w = self._writer = Writer(self._file, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+            w = self._writer = BlockWriter(self._file, chunk_size=CHUNK_SIZE)
             # The file object buffers this, so a full disk usually shows up later, via close().
             w.start(profile="", library=f"hilctl/{__version__}")
             self._layout = CycleLayout(self.fields, self.n_joints)
@@ -182,27 +183,55 @@ class RunLog:
             except queue.Empty:
                 time.sleep(POLL_S)
 
+    def _ns(self, t: float) -> int:
+        # A NaN/inf time must not kill the log; such a message gets the start time.
+        return self.start_ns + round(t * 1e9) if math.isfinite(t) else self.start_ns
+
+    def _write_cycles(self, cycles: list) -> None:
+        """Consecutive cycles as one block: encoding and records in a few array operations."""
+        k = np.fromiter((c[0] for c in cycles), np.int64, len(cycles))
+        t = np.fromiter((c[1] for c in cycles), np.float64, len(cycles))
+        finite = np.isfinite(t)
+        ns = np.full(len(cycles), self.start_ns, np.int64)
+        ns[finite] += np.rint(t[finite] * 1e9).astype(np.int64)
+        payloads = self._layout.encode_block(k, t, np.stack([c[2] for c in cycles]))
+        self._writer.add_block(self._cycle_ch, ns.astype(np.uint64), payloads, (k & 0xFFFFFFFF).astype(np.uint32))
+        self._written += len(cycles)
+
     def _run(self) -> None:
-        w, encode, t, ns = self._writer, self._layout.encode, 0.0, self.start_ns
+        w, t, cycles = self._writer, 0.0, []
         item = ()
         try:
             while (item := self._get()) is not None:
-                k, t, payload = item
-                # A NaN/inf time must not kill the log; such a message gets the start time.
-                ns = self.start_ns + round(t * 1e9) if math.isfinite(t) else self.start_ns
-                if k is None:
-                    self._add_event(ns, payload)
-                    continue
-                if type(k) is str:
-                    channel = self._extra[k]
-                    channel[1] += 1
-                    w.add_message(channel[0], ns, orjson.dumps(payload), ns, channel[1] & 0xFFFFFFFF)
-                    continue
-                w.add_message(self._cycle_ch, ns, encode(k, t, payload), ns, k & 0xFFFFFFFF)
-                self._written += 1
+                while item is not None:  # take what is queued; consecutive cycles go as one block
+                    k, t, payload = item
+                    if type(k) is int:
+                        cycles.append(item)
+                    else:
+                        if cycles:
+                            self._write_cycles(cycles)
+                            cycles = []
+                        if k is None:
+                            self._add_event(self._ns(t), payload)
+                        else:
+                            channel = self._extra[k]
+                            channel[1] += 1
+                            ns = self._ns(t)
+                            w.add_message(channel[0], ns, orjson.dumps(payload), ns, channel[1] & 0xFFFFFFFF)
+                    if len(cycles) >= BLOCK:
+                        break
+                    try:
+                        item = self._queue.get_nowait()
+                    except queue.Empty:
+                        break
+                if cycles:
+                    self._write_cycles(cycles)
+                    cycles = []
+                if item is None:
+                    break
             if self.dropped:  # say so in the log itself, where the analysis will look
                 detail = f"{self.dropped} cycles/events dropped: the log writer could not keep up"
-                self._add_event(ns, {"t": t, "kind": "info", "reason": "dropped", "detail": detail})
+                self._add_event(self._ns(t), {"t": t, "kind": "info", "reason": "dropped", "detail": detail})
             w.finish()
             self._file.close()
         except Exception as exc:  # reported by close(), never on the control thread
