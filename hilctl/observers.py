@@ -35,6 +35,10 @@ class NominalDynamics:
         self.data = model.createData()
         self.n = model.nv
         self._zero = np.zeros(model.nv)
+        # Without gravity, RNEA(q, 0, x) is M0(q)·x: one recursive pass, no mass matrix formed.
+        self._weightless = pin.Model(model)
+        self._weightless.gravity = pin.Motion.Zero()
+        self._weightless_data = self._weightless.createData()
 
     def accel(self, q, v, tau):
         return pin.aba(self.model, self.data, q, v, tau)
@@ -44,9 +48,8 @@ class NominalDynamics:
         return self.data.ddq, self.data.ddq_dq, self.data.ddq_dv
 
     def inertia_times(self, q, x):
-        """M0(q)·x as RNEA(q, 0, x) − g(q): two recursive passes, no mass matrix formed."""
-        return pin.rnea(self.model, self.data, q, self._zero, x) - pin.computeGeneralizedGravity(
-            self.model, self.data, q)
+        """M0(q)·x."""
+        return pin.rnea(self._weightless, self._weightless_data, q, self._zero, x)
 
 
 def fal(x: np.ndarray, alpha: float, delta: float) -> np.ndarray:

@@ -97,7 +97,7 @@ def test_ee_nftsmc_tracks_the_sim_profile(tmp_path):
 
 
 def test_the_disturbance_torque_from_rnea_equals_the_mass_matrix_product(tmp_path):
-    """d̂ = M0(q̂)·â is logged through RNEA(q, 0, â) − g(q); it must equal the CRBA mass matrix times â."""
+    """d̂ = M0(q̂)·â is logged as RNEA(q, 0, â) of a weightless copy; it must equal the CRBA mass matrix times â."""
     from hilctl.observers import NominalDynamics
 
     exp = Experiment(load_profile("sim", [f"log.dir={tmp_path}"]), "e-e-nftsmc")

@@ -39,18 +39,20 @@ class SimPlant:
         self.dt, self.h = dt, dt / substeps
         self.substeps = substeps
         self.disturbance = disturbance
-        self.friction_terms = np.array([viscous, coulomb], dtype=float).reshape(2, n)
-        self.viscous, self.coulomb = self.friction_terms
         self.coulomb_velocity = coulomb_velocity
         self.noise_std, self.quantization = noise_std, quantization
         self.rng = rng
-        self.x = np.zeros((2, n))
+        # One work array for the compiled steps (fewer arguments to pass): rows q, q̇ (the state x),
+        # the τ held, the four RK4 stage accelerations, and the q, q̇, τ_total a stage is evaluated at.
+        self._work = np.zeros((10, n))
+        self.x, self.tau, self._stages, self._inputs = np.split(self._work, [2, 3, 7])
+        self.tau = self.tau[0]
         self.q, self.v = self.x
         self.q[:], self.v[:] = q0, v0
         self.t = 0.0
-        self.tau = np.zeros(n)
-        self._stages = np.zeros((4, n))  # RK4 stage accelerations
-        self._inputs = np.zeros((3, n))  # q, q̇, τ of the stage being evaluated
+        self._terms = np.vstack([np.broadcast_to(viscous, n), np.broadcast_to(coulomb, n), disturbance.terms])
+        self.viscous, self.coulomb = self._terms[0], self._terms[1]
+        self._constants = np.array([self.h, coulomb_velocity, disturbance.decay, disturbance.scale])
         self._truth = np.zeros((3, n))
         self._y = np.zeros(n)
         self._noise, self._noise_at = np.zeros((0, n)), 0
@@ -63,9 +65,7 @@ class SimPlant:
         return pin.aba(self.model, self.data, q, v, tau + self.disturbance(t) - self.friction(v))
 
     def _stage_inputs(self, stage: int, previous: np.ndarray) -> np.ndarray:
-        d = self.disturbance
-        rk4_stage(stage, previous, self.t, self.h, self.x, self.tau, self._stages, self._inputs,
-                  self.friction_terms, self.coulomb_velocity, d.terms, d.decay, d.scale)
+        rk4_stage(stage, previous, self.t, self._work, self._terms, self._constants)
         return self._inputs
 
     def _rk4(self) -> None:
@@ -73,7 +73,7 @@ class SimPlant:
         for stage in range(4):
             q, v, tau = self._stage_inputs(stage, acc)
             acc = pin.aba(self.model, self.data, q, v, tau)
-        rk4_finish(acc, self.h, self.x, self._stages)
+        rk4_finish(acc, self._work, self._constants)
         self.t += self.h
 
     def measure(self) -> np.ndarray:
@@ -120,36 +120,41 @@ class SimPlant:
 
 
 @kernel
-def rk4_stage(stage, previous, t, h, x, tau, stages, inputs, friction, coulomb_velocity, terms, decay, scale):
-    """Into `inputs`, the (q, q̇, τ_total) at which RK4 stage `stage` (0–3) evaluates the arm's acceleration;
-    `previous` is stage − 1's acceleration, kept in stages[stage − 1]. τ_total = τ + d(t_s) − friction(q̇_s)."""
-    n = tau.size
+def rk4_stage(stage, previous, t, work, terms, constants):
+    """Into work's input rows, the (q, q̇, τ_total) at which RK4 stage `stage` (0–3) evaluates the arm's
+    acceleration; `previous` is stage − 1's, kept in its stage row. τ_total = τ + d(t_s) − friction(q̇_s).
+
+    work rows: q, q̇, τ, k1…k4, inputs q, q̇, τ_total; terms rows: viscous, Coulomb, then the
+    disturbance's A, ω, B, C; constants: h, Coulomb smoothing velocity, the disturbance's λ and scale.
+    """
+    h, coulomb_velocity, decay, scale = constants
     if stage > 0:
-        stages[stage - 1, :] = previous
+        work[2 + stage, :] = previous
     c = 0.0 if stage == 0 else (0.5 * h if stage < 3 else h)
     ts = t + c
-    for j in range(n):
-        q, v = x[0, j], x[1, j]
+    for j in range(work.shape[1]):
+        q, v = work[0, j], work[1, j]
         if stage == 0:
             qs, vs = q, v
         elif stage == 1:
-            qs, vs = q + c * v, v + c * stages[0, j]
+            qs, vs = q + c * v, v + c * work[3, j]
         else:  # the stage's position moves with the previous stage's velocity
-            v_prev = v + 0.5 * h * stages[stage - 2, j]
-            qs, vs = q + c * v_prev, v + c * stages[stage - 1, j]
-        d = scale * (terms[0, j] * np.sin(terms[1, j] * ts) + terms[2, j] * np.exp(-decay * ts) + terms[3, j])
-        f = friction[0, j] * vs + friction[1, j] * np.tanh(vs / coulomb_velocity)
-        inputs[0, j], inputs[1, j], inputs[2, j] = qs, vs, tau[j] + d - f
+            v_prev = v + 0.5 * h * work[stage + 1, j]
+            qs, vs = q + c * v_prev, v + c * work[stage + 2, j]
+        d = scale * (terms[2, j] * np.sin(terms[3, j] * ts) + terms[4, j] * np.exp(-decay * ts) + terms[5, j])
+        f = terms[0, j] * vs + terms[1, j] * np.tanh(vs / coulomb_velocity)
+        work[7, j], work[8, j], work[9, j] = qs, vs, work[2, j] + d - f
 
 
 @kernel
-def rk4_finish(last, h, x, stages):
+def rk4_finish(last, work, constants):
     """x += h/6·(k1 + 2k2 + 2k3 + k4) for q (velocities) and q̇ (accelerations)."""
-    stages[3, :] = last
-    for j in range(x.shape[1]):
-        v = x[1, j]
-        v2 = v + 0.5 * h * stages[0, j]
-        v3 = v + 0.5 * h * stages[1, j]
-        v4 = v + h * stages[2, j]
-        x[0, j] = x[0, j] + h / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4)
-        x[1, j] = v + h / 6.0 * (stages[0, j] + 2.0 * stages[1, j] + 2.0 * stages[2, j] + stages[3, j])
+    h = constants[0]
+    work[6, :] = last
+    for j in range(work.shape[1]):
+        v = work[1, j]
+        v2 = v + 0.5 * h * work[3, j]
+        v3 = v + 0.5 * h * work[4, j]
+        v4 = v + h * work[5, j]
+        work[0, j] = work[0, j] + h / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4)
+        work[1, j] = v + h / 6.0 * (work[3, j] + 2.0 * work[4, j] + 2.0 * work[5, j] + work[6, j])
