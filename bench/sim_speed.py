@@ -1,0 +1,127 @@
+"""Speed of the simulated experiment and of one control cycle's compute (issue 5's targets 1, 2, 4, 5).
+
+    python bench/sim_speed.py [--repeat 7]
+
+Prints medians over --repeat runs of:
+  * `hilctl --help` and `hilctl run --profile sim` as whole commands (interpreter start included);
+  * the loop of `--profile sim` in-process per simulated cycle, everything included (plant, observer,
+    controller, shaping, supervision, ground truth, statistics, logging), with the 18-state EKF-ESO
+    and with the KF-ESO, and the speed-up over real time;
+  * the same with the log's write_cycle replaced by a no-op: the difference is what logging costs the
+    control thread, the writer thread's share of the interpreter included; and the time of the
+    write_cycle call itself (median, p99, max: it must never block);
+  * the compute a hardware cycle needs (observer update, control law, supervision and shaping), per
+    cycle over a replayed run of the sim profile: median and p99.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hilctl.experiment import Experiment
+from hilctl.log import RunLog, read_log
+from hilctl.profile import load_profile
+
+HILCTL = Path(sys.executable).with_name("hilctl")
+
+
+def wall(cmd: list[str], repeat: int) -> float:
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def loop_per_cycle(log_dir: str, repeat: int, *overrides: str) -> float:
+    times = []
+    for _ in range(repeat):
+        exp = Experiment(load_profile("sim", [f"log.dir={log_dir}", *overrides]), "e-e-nftsmc")
+        t0 = time.perf_counter()
+        result = exp.run()
+        times.append((time.perf_counter() - t0) / result.outcome.cycles)
+    return statistics.median(times)
+
+
+def write_cycle_calls(log_dir: str) -> np.ndarray:
+    """Durations of every write_cycle call of one run, timed on the control thread."""
+    durations, original, perf = [], RunLog.write_cycle, time.perf_counter
+
+    def timed(self, k, t, values):
+        t0 = perf()
+        original(self, k, t, values)
+        durations.append(perf() - t0)
+
+    RunLog.write_cycle = timed
+    try:
+        Experiment(load_profile("sim", [f"log.dir={log_dir}"]), "e-e-nftsmc").run()
+    finally:
+        RunLog.write_cycle = original
+    return np.array(durations)
+
+
+def compute_per_cycle(log_dir: str) -> np.ndarray:
+    """Replays a logged sim run's measurements and applied torques through a fresh observer, controller,
+    supervisor and shaper, in the loop's order, timing each cycle's compute."""
+    lp = load_profile("sim", [f"log.dir={log_dir}"])
+    log = read_log(Experiment(lp, "e-e-nftsmc").run().log_path)
+    parts = Experiment(lp, "e-e-nftsmc").parts
+    obs, ctrl, sup, shaper, traj = (parts[k] for k in ("observer", "controller", "supervisor", "shaper", "trajectory"))
+    y_all, tau_all = log.fields["q_meas"], log.fields["tau_applied"]
+    obs.reset(y_all[0])
+    perf, durations = time.perf_counter, np.zeros(len(y_all) - 1)
+    for k in range(1, len(y_all)):
+        q_d, qd_d, qdd_d = traj.sample(log.t[k])
+        y, tau_prev = y_all[k], tau_all[k - 1]
+        t0 = perf()
+        obs.update(y, tau_prev)
+        tau_c, e, _ = ctrl.compute(q_d, qd_d, qdd_d, obs.q, obs.qd, obs.a)
+        sup.check(y, obs.qd, e)
+        shaper.shape(tau_c, y, obs.qd)
+        durations[k - 1] = perf() - t0
+    return durations
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=7)
+    args = parser.parse_args()
+    us = 1e6
+    with tempfile.TemporaryDirectory() as tmp:
+        loop_per_cycle(tmp, 1)  # compile (or load) the kernels once before timing anything
+        help_s = wall([str(HILCTL), "--help"], args.repeat)
+        run_s = wall([str(HILCTL), "run", "--profile", "sim", "--set", f"log.dir={tmp}"], args.repeat)
+        print(f"whole commands (median of {args.repeat}):  hilctl --help {help_s:.2f} s   "
+              f"hilctl run --profile sim {run_s:.2f} s")
+        for label, overrides in (("EKF-ESO", ()), ("KF-ESO", ("observer.kind=kf-eso",))):
+            per_cycle = loop_per_cycle(tmp, args.repeat, *overrides)
+            print(f"loop, {label:8s} {per_cycle * us:6.1f} µs per simulated 1 ms cycle = "
+                  f"{1e-3 / per_cycle:5.1f}× real time")
+        with_log = loop_per_cycle(tmp, args.repeat)
+        original = RunLog.write_cycle
+        RunLog.write_cycle = lambda self, k, t, values: None
+        try:
+            without_log = loop_per_cycle(tmp, args.repeat)
+        finally:
+            RunLog.write_cycle = original
+        calls = write_cycle_calls(tmp)
+        print(f"logging   {with_log * us:6.1f} µs per cycle with the log, {without_log * us:.1f} without: "
+              f"{(with_log - without_log) * us:+.1f} µs;  write_cycle call p50 {np.median(calls) * us:.1f} µs "
+              f"p99 {np.percentile(calls, 99) * us:.1f} µs max {calls.max() * us:.0f} µs")
+        compute = compute_per_cycle(tmp)
+        print(f"compute   observer + controller + supervision + shaping: p50 {np.median(compute) * us:.1f} µs  "
+              f"p99 {np.percentile(compute, 99) * us:.1f} µs  max {compute.max() * us:.0f} µs "
+              f"({compute.size} cycles)")
+
+
+if __name__ == "__main__":
+    main()
