@@ -29,7 +29,7 @@ class Shaper:
         bad = shape_torque(tau_raw, q, qd, self.tau_max, self.q_min, self.q_max, self.v_max, self.max_step,
                            self.prev, tau)
         if bad:
-            joints = [i + 1 for i in np.flatnonzero(~np.isfinite(tau_raw))]
+            joints = (np.flatnonzero(~np.isfinite(tau_raw)) + 1).tolist()
             raise SafetyFault(f"non-finite controller torque on joint(s) {joints}")
         return tau
 
