@@ -63,6 +63,10 @@ def run(
         raise HilctlError(f"{lp.source}: --emulate, --interface and --channel need a CAN profile "
                           "(plant.kind: can), e.g. --profile canbus")
     experiments = [Experiment(lp, name, emulate, interface, channel) for name in lp.profile.controllers]
+    from hilctl.jit import cache_is_cold
+
+    if cache_is_cold():
+        console.print("[dim]First run after installing: compiling the control kernels (≈ 10 s, once).[/dim]")
     signal.signal(signal.SIGTERM, _terminate)
     faulted, results = False, []
     for exp in experiments:

@@ -13,8 +13,21 @@ supervisor catches, rather than an exception thrown from inside the cycle.
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numba
+
+PACKAGE = Path(__file__).parent
 
 
 def kernel(fn):
     return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+
+
+def cache_is_cold() -> bool:
+    """True when no kernel has been compiled into the package's cache yet (the first run after an
+    install); False when it has, or when the package is read-only and the cache lives elsewhere."""
+    if not os.access(PACKAGE, os.W_OK):
+        return False
+    return not any(PACKAGE.rglob("__pycache__/*.nbi"))
