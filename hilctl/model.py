@@ -6,6 +6,9 @@ Pinocchio's `Model` is shared and never mutated after construction; every consum
 
 from __future__ import annotations
 
+import os
+import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -32,15 +35,54 @@ def load_urdf(path: Path) -> pin.Model:
     if not path.is_file():
         raise ModelError(f"robot URDF not found: {path} (builtin models: {', '.join(BUILTIN_MODELS)})")
     try:
-        model = pin.buildModelFromUrdf(str(path))
+        with _native_stderr() as parser_said:
+            model = pin.buildModelFromUrdf(str(path))
     except (RuntimeError, ValueError) as exc:
-        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ModelError(f"invalid URDF {path}: {first_line}") from None
+        # urdfdom writes the real reason to the C stderr ("Error: ... at line N in model.cpp"); Pinocchio's
+        # exception only says the file is not valid.
+        said = [line.strip() for line in parser_said() if line.strip().startswith("Error:")]
+        why = said[0].removeprefix("Error:").strip() if said else (str(exc).strip().splitlines() or [""])[0]
+        raise ModelError(f"invalid URDF {path}: {why or type(exc).__name__}") from None
     if model.nq != model.nv:
         raise ModelError(f"URDF {path}: only revolute/prismatic joints are supported (nq={model.nq}, nv={model.nv})")
     if model.nv == 0:
         raise ModelError(f"URDF {path}: the model has no movable joints")
+    check_limits(model, path)
     return model
+
+
+def check_limits(model: pin.Model, path: Path) -> None:
+    """Limits that safety relies on: lower < upper, and positive velocity and effort limits."""
+    names = model.names[1:]
+    lo, hi = np.asarray(model.lowerPositionLimit), np.asarray(model.upperPositionLimit)
+    for j in range(model.nv):
+        if not lo[j] < hi[j]:
+            raise ModelError(f"URDF {path}: joint {names[j]} has inverted position limits "
+                             f"(lower {lo[j]:g} ≥ upper {hi[j]:g})")
+        for what, limit in (("velocity", model.velocityLimit[j]), ("effort", model.effortLimit[j])):
+            if not limit > 0:
+                raise ModelError(f"URDF {path}: joint {names[j]} has {what} limit {limit:g}; it must be positive")
+
+
+@contextmanager
+def _native_stderr():
+    """Capture what native code writes to file descriptor 2 inside the block; yields a function that
+    returns those lines (read after the block)."""
+    lines: list[str] = []
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr at all: nothing to capture
+        yield lambda: lines
+        return
+    with tempfile.TemporaryFile(mode="w+b") as sink:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield lambda: lines
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            lines.extend(sink.read().decode("utf-8", "replace").splitlines())
 
 
 def scaled_copy(model: pin.Model, mass_scale: float, inertia_scale: float) -> pin.Model:
