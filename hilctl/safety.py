@@ -23,7 +23,7 @@ class Shaper:
 
     def shape(self, tau_raw: np.ndarray, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         if not np.all(np.isfinite(tau_raw)):
-            bad = [i + 1 for i in np.flatnonzero(~np.isfinite(tau_raw))]
+            bad = [int(i) + 1 for i in np.flatnonzero(~np.isfinite(tau_raw))]
             raise SafetyFault(f"non-finite controller torque on joint(s) {bad}")
         tau = np.clip(tau_raw, -self.tau_max, self.tau_max)
         push_down = (q >= self.q_max) | (qd > self.v_max)
