@@ -116,35 +116,47 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
                 progress(k)
             clock.wait_next()
         reason, fault = "completed", False
-    except SafetyFault as exc:
-        reason, fault = str(exc), True
-        log.event(t, "fault", reason, f"cycle {k}")
     except KeyboardInterrupt as exc:
         reason, fault, interrupted = f"interrupted ({exc or 'Ctrl-C'})", True, True
-    except HilctlError as exc:  # the log writer died, the bus refused a frame, the arm refused to come up
+    except HilctlError as exc:  # a safety fault, a dead log writer, a bus or an arm that refused
         reason, fault = str(exc), True
+        log.event(t, "fault", reason, f"cycle {k}")
     finally:
         with signals_held():  # a second Ctrl-C must not cut the stop sequence short
             plant.stop()
-        log.event(t, "stop", reason, f"{done} cycles")
+            log.event(t, "stop", reason, f"{done} cycles")
     if progress is not None:
         progress(done)
     return LoopOutcome(cycles=done, reason=reason, fault=fault, interrupted=interrupted,
                        timing=None if timing is None else timing.summary(getattr(clock, "missed", 0)))
 
 
+HELD_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
 @contextmanager
 def signals_held():
-    """SIGINT, SIGTERM and SIGHUP wait (are delivered after) while the block runs, on the main thread."""
-    held = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
+    """SIGINT, SIGTERM and SIGHUP that arrive while the block runs take effect after it (main thread only).
+
+    Not by blocking them: the kernel hands a process-directed signal (Ctrl-C, kill) to any thread that does
+    not block it (the log writer, the bus reader), and Python then runs the handler on the main thread all
+    the same. So the handlers only note the signal during the block; it is raised again after it."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    noted: list[int] = []
+    previous = {}
+    for signum in HELD_SIGNALS:
+        handler = signal.getsignal(signum)
+        if handler is not None:  # None: installed outside Python, cannot be put back
+            previous[signum] = signal.signal(signum, lambda n, frame: noted.append(n))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        for signum in dict.fromkeys(noted):
+            signal.raise_signal(signum)  # the handler of before runs now (e.g. KeyboardInterrupt)
 
 
 class Timing:
