@@ -5,6 +5,7 @@ Heavy modules (numpy, Pinocchio, mcap) are imported inside the commands so `hilc
 
 from __future__ import annotations
 
+import logging
 import signal
 import sys
 from pathlib import Path
@@ -154,7 +155,7 @@ def _load_report(path: Path, transient: float | None, band: float):
     log = read_log(path)
     if not log.complete:
         err_console.print(f"[yellow]warning: {path} was cut short; recovered {len(log.k)} cycles from its "
-                          "complete chunks[/yellow]", highlight=False)
+                          "complete chunks[/yellow]", highlight=False, soft_wrap=True)
     return log, analyse(log, transient, band)
 
 
@@ -300,7 +301,26 @@ def profiles() -> None:
     console.print(table)
 
 
+class OneLineFormatter(logging.Formatter):
+    """A warning from a driver or a library as one line on stderr: an exception's type and message,
+    never its traceback (the stop sequence logs what it could not do and goes on)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        text = f"hilctl: {record.levelname.lower()}: {record.getMessage()}"
+        if record.exc_info and record.exc_info[1] is not None:
+            exc = record.exc_info[1]
+            text += f" ({type(exc).__name__}: {exc})"
+        return " ".join(text.split("\n"))
+
+
+def _log_to_stderr() -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(OneLineFormatter())
+    logging.basicConfig(level=logging.WARNING, handlers=[handler], force=True)
+
+
 def main() -> None:
+    _log_to_stderr()
     try:
         app()
     except HilctlError as exc:
