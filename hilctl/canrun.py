@@ -20,11 +20,14 @@ _virtual_channels = itertools.count(1)
 
 
 def make_driver(lp: LoadedProfile, n: int) -> drivers.Driver:
-    info = drivers.load(lp.profile.driver.name)
+    try:
+        info = drivers.load(lp.profile.driver.name)
+    except drivers.DriverError as exc:
+        raise ProfileError(f"{lp.where('driver.name')}: {exc}") from None
     try:
         return info.driver(dict(lp.profile.driver.params), n)
-    except drivers.DriverError as exc:
-        raise ProfileError(f"{lp.source}: {exc}") from None
+    except drivers.DriverError as exc:  # the joint count is the robot's: say so, it may be the mismatch
+        raise ProfileError(f"{lp.source}: {exc}; robot.urdf {lp.profile.robot.urdf!r} has {n} joints") from None
 
 
 def reply_timeout(lp: LoadedProfile, host: drivers.Driver) -> float:
@@ -50,10 +53,17 @@ def bus_load(lp: LoadedProfile, host: drivers.Driver) -> float:
     return load
 
 
-def injected_faults(lp: LoadedProfile) -> InjectedFaults:
+def injected_faults(lp: LoadedProfile, n: int) -> InjectedFaults:
     f = lp.profile.emulator.faults
+    for key in ("silent", "malformed", "wrong_id", "motor_fault"):
+        bad = [j for j in getattr(f, key) if not 1 <= j <= n]
+        if bad:  # a fault that silently never happens would make a rehearsal pass that should fail
+            raise ProfileError(f"{lp.where(f'emulator.faults.{key}')}: joint {bad[0]} does not exist "
+                               f"(joints are numbered 1 to {n})")
     return InjectedFaults(
         silent={j - 1: t for j, t in f.silent.items()},
+        malformed={j - 1: t for j, t in f.malformed.items()},
+        wrong_id={j - 1: t for j, t in f.wrong_id.items()},
         motor_fault={j - 1: (t, name) for j, (t, name) in f.motor_fault.items()},
         late_from_s=f.late_from_s, late_s=f.late_s, die_at_s=f.die_at_s,
     )
@@ -87,7 +97,7 @@ class ServedArm:
         except drivers.DriverError as exc:
             raise ProfileError(f"{lp.source}: {exc}") from None
         self.arm = EmulatedArm(sim_plant_factory(1.0 / p.emulator.physics_rate_hz), p.emulator.watchdog_s,
-                               injected_faults(lp))
+                               injected_faults(lp, robot.n))
         self.bus = open_bus(interface, channel, p.bus.bitrate)
         try:
             self.server = EmulatorServer(self.bus, device, self.arm, host_view)
@@ -163,6 +173,14 @@ class CanSession:
     def _start_emulator(self, sim_plant_factory) -> None:
         self.server = ServedArm(self.lp, self.robot, self.interface, self.channel, sim_plant_factory)
         self.arm = self.server.arm
+
+    def realtime_threads(self) -> tuple[int, ...]:
+        """The threads the loop waits on, for the loop's real-time priority: the bus reader, and an
+        in-process emulated arm's threads (real motors are never starved by the host's load)."""
+        threads = self.transport.reader_threads()
+        if self.server is not None:
+            threads += self.server.server.threads() + self.arm.threads()
+        return threads
 
     @property
     def needs_consent(self) -> bool:

@@ -3,7 +3,8 @@
 It behaves like the hardware: the physics runs on its own clock, a reply carries the state from
 before the command it answers, a motor that stops hearing commands disables itself (CAN-timeout
 watchdog), disabled joints hold still (brakes), and faults can be injected: a joint stops replying,
-a motor raises a fault flag, replies come late.
+replies with the wrong length or on the wrong ID, a motor raises a fault flag, replies come late, the
+whole arm dies.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ class InjectedFaults:
     """Faults the emulated arm produces, each from a time (s since the emulator started)."""
 
     silent: dict[int, float] = field(default_factory=dict)  # joint -> stops replying from t
+    malformed: dict[int, float] = field(default_factory=dict)  # joint -> replies one byte short from t
+    wrong_id: dict[int, float] = field(default_factory=dict)  # joint -> replies on arbitration ID + 1 from t
     motor_fault: dict[int, tuple[float, str]] = field(default_factory=dict)  # joint -> (t, fault name)
     late_from_s: float | None = None  # replies held back by late_s from this time on
     late_s: float = 0.0
@@ -103,9 +106,24 @@ class EmulatedArm:
         return time.monotonic() - self._t0
 
     def silent(self, joint: int) -> bool:
-        t = self.faults.silent.get(joint)
         dead = self.faults.die_at_s is not None and self.now() >= self.faults.die_at_s
-        return dead or (t is not None and self.now() >= t)
+        return dead or self._from(self.faults.silent, joint)
+
+    def _from(self, faults: dict[int, float], joint: int) -> bool:
+        t = faults.get(joint)
+        return t is not None and self.now() >= t
+
+    def garbled(self, joint: int, msg: can.Message) -> can.Message:
+        """A joint's reply as the injected faults deform it: one byte short (a wrong DLC), or on the next
+        arbitration ID (a reply ID set one off: another joint's, or one the arm does not use)."""
+        data, aid = bytes(msg.data), msg.arbitration_id
+        if self._from(self.faults.malformed, joint):
+            data = data[:-1]
+        if self._from(self.faults.wrong_id, joint):
+            aid = (aid + 1) & (0x1FFFFFFF if msg.is_extended_id else 0x7FF)
+        if (data, aid) == (bytes(msg.data), msg.arbitration_id):
+            return msg
+        return can.Message(arbitration_id=aid, data=data, is_extended_id=msg.is_extended_id)
 
     def reply_delay(self) -> float:
         late = self.faults.late_from_s
@@ -138,6 +156,10 @@ class EmulatedArm:
     def start(self) -> None:
         self._t0 = time.monotonic()
         self._thread.start()
+
+    def threads(self) -> tuple[int, ...]:
+        """Native ids of the threads that answer for the arm: its physics (see EmulatorServer.threads)."""
+        return (self._thread.native_id,) if self._thread.native_id is not None else ()
 
     def stop(self) -> None:
         self._stop.set()
@@ -197,6 +219,8 @@ class EmulatorServer(can.Listener):
         joint = self._joint_of(msg)
         if self.arm.silent(-1 if joint is None else joint):
             return
+        if joint is not None:
+            msg = self.arm.garbled(joint, msg)
         delay = self.arm.reply_delay()
         if delay:
             threading.Timer(delay, self._send_now, (msg,)).start()
@@ -211,6 +235,10 @@ class EmulatorServer(can.Listener):
 
     def on_error(self, exc: Exception) -> None:
         self.errors += 1
+
+    def threads(self) -> tuple[int, ...]:
+        """Native ids of the threads that read the bus and answer (python-can's Notifier readers)."""
+        return tuple(t.native_id for t in getattr(self.notifier, "_readers", []) if getattr(t, "native_id", None))
 
     def stop(self) -> None:
         """Notifier calls this on stop; nothing to release here."""

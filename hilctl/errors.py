@@ -19,6 +19,12 @@ class LogError(HilctlError):
     """A run log cannot be written or read."""
 
 
+class RunLogFailed(LogError):
+    """The log could not be written during a run: the run was stopped as on any fault."""
+
+    exit_code = 1
+
+
 class SafetyFault(HilctlError):
     """Supervision or shaping stopped the run; `reason` says why."""
 

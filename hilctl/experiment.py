@@ -5,6 +5,7 @@ from __future__ import annotations
 import gc
 import platform
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -18,12 +19,12 @@ import yaml
 import hilctl
 from hilctl import controllers as ctl
 from hilctl import observers as obs
-from hilctl.canrun import CanSession, bus_load, make_driver
+from hilctl.canrun import CanSession, bus_load, injected_faults, make_driver
 from hilctl.clock import RealTimeClock, SimClock, tune_for_realtime, untune
 from hilctl.disturbance import Disturbance
-from hilctl.errors import HilctlError, ProfileError
+from hilctl.errors import HilctlError, LogError, ProfileError, RunLogFailed
 from hilctl.log import FRAMES_TOPIC, TIMING_TOPIC, RunLog
-from hilctl.loop import LoopOutcome, LoopParts, run_loop
+from hilctl.loop import LoopOutcome, LoopParts, run_loop, signals_held
 from hilctl.model import Robot, build_robot, load_urdf, urdf_path
 from hilctl.plants.sim import SimPlant
 from hilctl.profile import LoadedProfile, Profile
@@ -145,6 +146,20 @@ def log_path_for(log_dir: Path, profile_name: str, controller: str, now: datetim
     return path
 
 
+def writable_log_dir(lp: LoadedProfile) -> Path:
+    """log.dir, created if need be and probed with a real (nameless) file: fail before the bus is opened
+    or anyone is asked for consent, not after."""
+    folder = Path(lp.profile.log.dir)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        why = "it is not a directory" if isinstance(exc, FileExistsError) else exc.strerror or str(exc)
+        raise LogError(f"{lp.where('log.dir')}: cannot write logs in {folder}: {why}") from None
+    return folder
+
+
 def run_metadata(lp: LoadedProfile, controller: str, observer: str, robot: Robot,
                  tau_max: np.ndarray) -> dict[str, str]:
     resolved = lp.profile.model_copy(deep=True)
@@ -202,6 +217,8 @@ class Experiment:
         if self.on_can:
             self.host = make_driver(lp, n)
             self.bus_load = bus_load(lp, self.host)
+            if emulate:
+                injected_faults(lp, n)  # checked now, with the rest of the profile
             self.plant = None
             clock = RealTimeClock(self.dt)
         else:
@@ -220,6 +237,7 @@ class Experiment:
             inertia_times=obs.NominalDynamics(robot.nominal).inertia_times,
             n_cycles=self.n_cycles,
         )
+        self.log_dir = writable_log_dir(lp)  # last: every other check first, so bad input leaves no folder
 
     def connect(self) -> CanSession:
         """Open the bus (and start the emulated arm); nothing is enabled yet."""
@@ -240,7 +258,7 @@ class Experiment:
             if self.session.needs_consent and not self.consented:
                 self.close()
                 raise HilctlError("torque on a real bus needs the preflight and consent first (hilctl run)")
-        path = log_path_for(Path(p.log.dir), lp.source.stem, self.controller, datetime.now(timezone.utc))
+        path = log_path_for(self.log_dir, lp.source.stem, self.controller, datetime.now(timezone.utc))
         started = time.perf_counter()
         metadata = run_metadata(lp, self.controller, self.observer_kind, self.robot, self.tau_max)
         if self.on_can:
@@ -258,8 +276,7 @@ class Experiment:
         try:
             if self.on_can:
                 self.session.transport.sink = lambda t, d, m: log.record(FRAMES_TOPIC, t, frame_record(t, d, m))
-                notes = tune_for_realtime(p.realtime.priority, p.realtime.cpu,
-                                          self.session.transport.reader_threads())
+                notes = tune_for_realtime(p.realtime.priority, p.realtime.cpu, self.session.realtime_threads())
                 for note in notes:
                     log.event(0.0, "info", "real-time", note)
                 if p.realtime.gc_freeze:
@@ -271,20 +288,21 @@ class Experiment:
                 sys.setswitchinterval(GIL_SWITCH_S)
             outcome = run_loop(LoopParts(log=log, plant=self.plant, **self.parts), progress)
         finally:
-            if self.on_can:
-                gc.enable()
-                gc.unfreeze()
-                untune()
-                sys.setswitchinterval(switch_interval)
-                counts = self.session.transport.counts
-                stopped_at = 0.0 if outcome is None else outcome.cycles * self.dt
-                log.event(stopped_at, "info", "replies",
-                          f"expected {counts.expected}, missing {counts.missing}, late {counts.late}, "
-                          f"malformed {counts.malformed}, foreign {counts.foreign}, "
-                          f"send retries {counts.send_retries}")
-                self.session.transport.sink = None
-                self.close()
-            log.close()
+            with signals_held():  # a Ctrl-C now would leave the log unfinished
+                if self.on_can:
+                    gc.enable()
+                    gc.unfreeze()
+                    untune()
+                    sys.setswitchinterval(switch_interval)
+                    counts = self.session.transport.counts
+                    stopped_at = 0.0 if outcome is None else outcome.cycles * self.dt
+                    log.event(stopped_at, "info", "replies",
+                              f"expected {counts.expected}, missing {counts.missing}, late {counts.late}, "
+                              f"malformed {counts.malformed}, foreign {counts.foreign}, "
+                              f"send retries {counts.send_retries}")
+                    self.session.transport.sink = None
+                    self.close()
+                close_log(log, outcome)
         return RunResult(
             profile_name=lp.source.stem,
             controller=self.controller,
@@ -300,6 +318,23 @@ class Experiment:
             replies=None if not self.on_can else self.session.transport.counts,
             notes=notes,
         )
+
+
+def close_log(log: RunLog, outcome: LoopOutcome | None) -> None:
+    """Close the run's log; if it could not be written, say how the run ended too (the log cannot)."""
+    try:
+        log.close()
+    except LogError as exc:
+        if outcome is None:
+            raise
+        if not outcome.fault:
+            ended = "the run completed"
+        elif outcome.reason.startswith("log writer failed"):
+            ended = "the run was stopped"
+        else:
+            ended = f"the run was stopped ({outcome.reason})"
+        raise RunLogFailed(f"{exc}; {ended} after {outcome.cycles} cycles; the log keeps what was written "
+                           "before the failure") from None
 
 
 def frame_record(t: float, direction: str, msg) -> dict:

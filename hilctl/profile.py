@@ -77,6 +77,8 @@ class RealtimeConfig(Section):
 
 class EmulatorFaults(Section):
     silent: dict[int, NonNegativeFloat] = {}  # joint (1-based) → stops replying from t (s)
+    malformed: dict[int, NonNegativeFloat] = {}  # joint → its replies are one byte short from t
+    wrong_id: dict[int, NonNegativeFloat] = {}  # joint → its replies come on arbitration ID + 1 from t
     motor_fault: dict[int, tuple[NonNegativeFloat, str]] = {}  # joint → [t, fault name]
     late_from_s: NonNegativeFloat | None = None  # replies arrive late_s late from this time on
     late_s: NonNegativeFloat = 0.0

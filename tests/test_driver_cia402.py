@@ -292,6 +292,9 @@ class FakeArm:
     def reply_delay(self):
         return 0.0
 
+    def garbled(self, j, msg):
+        return msg
+
 
 class FakeTransport:
     """Like hilctl.plants.can.CanTransport, minimal: one bus opened with the driver's reply filters, one
