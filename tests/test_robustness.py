@@ -1,0 +1,530 @@
+"""Robustness: bad input, faults during a run and interruptions end cleanly, with nothing lost and nothing
+unsafe. docs/SAFETY.md's table names these tests (tests/test_safety_doc.py keeps the two in step).
+
+CAN runs use the emulated arm on python-can's in-process virtual bus, as in tests/test_can.py. That every
+motor was disabled by hilctl is read from the emulated arm itself: all joints disabled, none of them by its
+CAN-timeout watchdog (set to 10 s here, so that it cannot stand in for a stop sequence that failed).
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import mcap.reader
+import numpy as np
+import orjson
+import pytest
+
+from hilctl.errors import RunLogFailed
+from hilctl.experiment import Experiment
+from hilctl.log import read_log
+from hilctl.profile import load_profile
+from hilctl.safety import Shaper, Supervisor
+
+HILCTL = Path(sys.executable).with_name("hilctl")
+MIT_DISABLE = bytes.fromhex("fffffffffffffffd")
+N = 6
+CAN_PROFILES = ["canbus", "canbus-cia402"]
+STALE = r"no feedback from joint"
+LATE = rf"{STALE}|consecutive cycles missed their deadline"
+MODELS = Path(__file__).parents[1] / "hilctl" / "models"
+
+
+def hilctl(*args: str, cwd: Path, **kwargs) -> subprocess.CompletedProcess:
+    env = {**os.environ, "COLUMNS": "250", "NO_COLOR": "1", "TERM": "dumb"}
+    return subprocess.run([str(HILCTL), *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=120,
+                          **kwargs)
+
+
+def start_hilctl(*args: str, cwd: Path) -> subprocess.Popen:
+    env = {**os.environ, "COLUMNS": "250", "NO_COLOR": "1", "TERM": "dumb"}
+    return subprocess.Popen([str(HILCTL), *args], cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def wait_for_log(proc: subprocess.Popen, folder: Path, min_bytes: int = 1, timeout: float = 60) -> Path:
+    """The run's log once it has min_bytes on disk, the run still going."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            raise AssertionError(f"the run ended early, exit {proc.returncode}\n{out}\n{err}")
+        paths = list(folder.glob("*.mcap"))
+        if paths and paths[0].stat().st_size >= min_bytes:
+            return paths[0]
+        time.sleep(0.05)
+    proc.kill()
+    raise AssertionError(f"no log of {min_bytes} bytes in {folder} after {timeout} s")
+
+
+def frames(path: Path) -> list[dict]:
+    with open(path, "rb") as f:
+        return [orjson.loads(m.data) for _, _, m in mcap.reader.make_reader(f).iter_messages(topics=["/can/frames"])]
+
+
+def mit_disabled_ids(path: Path) -> set[int]:
+    return {f["id"] for f in frames(path) if f["dir"] == "tx" and bytes.fromhex(f["data"]) == MIT_DISABLE}
+
+
+def one_error_line(proc: subprocess.CompletedProcess) -> str:
+    assert "Traceback" not in proc.stderr + proc.stdout, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("hilctl: error: "), proc.stderr
+    return lines[0]
+
+
+# The emulated arm shares this process (and its GIL) with the loop. At the profiles' 400 Hz and 3 stale
+# cycles, a loaded two-core machine now and then keeps it from answering for 7.5 ms: a genuine stale-feedback
+# fault, but one that would end a test before its injected fault. These tests run at 100 Hz and allow 10
+# stale cycles (100 ms); the reply timeout follows the period (the profiles' 1.9 ms is tuned for 400 Hz).
+# test_can.py's silent-joint test covers the shipped 3-cycle limit.
+CAN_TEST_RATE = ["rate_hz=100", "bus.reply_timeout_s=null", "safety.max_stale_cycles=10"]
+
+
+def emulated(tmp_path: Path, profile: str, *overrides: str, duration: float = 1.5) -> Experiment:
+    """An emulated CAN run with CAN_TEST_RATE whose motors' own watchdog (0.1 s in the profiles) is out of the
+    way (10 s), so that a disabled motor at the end shows hilctl's stop sequence at work, not the watchdog's."""
+    lp = load_profile(profile, [f"log.dir={tmp_path}", f"duration_s={duration}", *CAN_TEST_RATE,
+                                "emulator.watchdog_s=10", *overrides])
+    return Experiment(lp, "e-e-nftsmc", emulate=True)
+
+
+def assert_stopped_safely(exp: Experiment, result, reason: str) -> None:
+    """The run ended on a fault whose reason matches, the log is complete up to it with the fault in
+    /hil/events, and hilctl's stop sequence (not the motors' watchdog) disabled every motor."""
+    outcome = result.outcome
+    assert outcome.fault and not outcome.interrupted and re.search(reason, outcome.reason), outcome.reason
+    log = read_log(result.log_path)
+    assert log.complete and 0 < len(log.k) == outcome.cycles
+    faults = [e for e in log.events if e["kind"] == "fault"]
+    stops = [e for e in log.events if e["kind"] == "stop"]
+    assert len(faults) == 1 and re.search(reason, faults[0]["reason"]) and stops[0]["reason"] == faults[0]["reason"]
+    if exp.on_can:
+        arm = exp.session.arm
+        assert not any(arm.enabled(j) for j in range(N)), "a motor was left enabled"
+        assert arm.watchdog_trips == 0, "the watchdog, not hilctl, disabled a motor"
+        if log.metadata["driver"] == "mit":
+            assert mit_disabled_ids(result.log_path) == {1, 2, 3, 4, 5, 6}
+
+
+def five_joint_urdf(tmp_path: Path) -> Path:
+    """arm6_dm without its last joint, link and tool flange: a valid 5-joint arm."""
+    text = (MODELS / "arm6_dm.urdf").read_text()
+    text = re.sub(r'\s*<joint name="wrist_3_joint".*?</joint>', "", text, flags=re.S)
+    text = re.sub(r'\s*<link name="wrist_3_link">.*?</link>', "", text, flags=re.S)
+    text = re.sub(r'\s*<joint name="tool0_fixed_joint".*?</joint>', "", text, flags=re.S)
+    text = re.sub(r'\s*<link name="tool0" />', "", text)
+    path = tmp_path / "five.urdf"
+    path.write_text(text)
+    return path
+
+
+def inverted_urdf(tmp_path: Path) -> Path:
+    text = (MODELS / "ur5.urdf").read_text()
+    first = re.search(r'<limit lower="(?P<lo>[^"]+)" upper="(?P<hi>[^"]+)"', text)
+    text = text.replace(first.group(0), f'<limit lower="{first["hi"]}" upper="{first["lo"]}"', 1)
+    path = tmp_path / "inverted.urdf"
+    path.write_text(text)
+    return path
+
+
+# --- 1. bad input: one line naming what and where, exit 2, no traceback, no log --------------------------
+
+CAN = ["-p", "canbus", "--emulate", "--yes"]
+CAN_RUN = [*CAN, *(arg for key in CAN_TEST_RATE for arg in ("--set", key))]
+BAD_INPUT = {
+    # id: (arguments, texts the error line must contain); TMP is replaced by the test's folder
+    "wrong-type": (["--set", "rate_hz=fast"], ["--set rate_hz=fast", "valid number"]),
+    "rate-zero": (["--set", "rate_hz=0"], ["--set rate_hz=0", "greater than 0"]),
+    "rate-negative": (["--set", "rate_hz=-400"], ["--set rate_hz=-400", "greater than 0"]),
+    "unknown-observer": (["--set", "observer.kind=nope"], ["--set observer.kind=nope", "'ekf-eso'"]),
+    "rate-over-bus-capacity": ([*CAN, "--set", "rate_hz=1000"], ["--set rate_hz=1000", "at most 494 Hz"]),
+    "unknown-driver": ([*CAN, "--set", "driver.name=nope"], ["--set driver.name=nope", "unknown driver 'nope'",
+                                                            "cia402, mit"]),
+    "missing-urdf": (["--set", "robot.urdf=TMP/none.urdf"], ["robot URDF not found", "TMP/none.urdf"]),
+    "invalid-urdf": (["--set", "robot.urdf=TMP/broken.urdf"], ["invalid URDF TMP/broken.urdf", "XML_ERROR"]),
+    "inverted-limits": (["--set", "robot.urdf=TMP/inverted.urdf"],
+                        ["TMP/inverted.urdf", "shoulder_pan_joint", "inverted position limits"]),
+    "urdf-joints-differ-from-driver": ([*CAN, "--set", "robot.urdf=TMP/five.urdf", "--set", "robot.armature=0.01",
+                                        "--set", "plant.friction.viscous=0", "--set", "plant.friction.coulomb=0",
+                                        "--set", "safety.torque_limit=3"],
+                                       ["canbus.yaml", "driver.params.command_ids", "list of 5", "has 5 joints"]),
+    "fault-on-a-joint-that-does-not-exist": ([*CAN, "--set", "emulator.faults.silent={9: 1.0}"],
+                                             ["--set emulator.faults.silent={9: 1.0}", "joint 9 does not exist"]),
+    "log-dir-not-a-directory": (["--set", "log.dir=/dev/full/logs"],
+                                ["--set log.dir=/dev/full/logs", "cannot write logs", "Not a directory"]),
+}
+
+
+@pytest.mark.parametrize("case", BAD_INPUT)
+def test_bad_input_is_one_line_exit_2_and_leaves_no_log(tmp_path, case):
+    """Each error names the problem and where, before any log (or log folder) exists. The other bad-input
+    cases (malformed YAML, unknown key, zero duration, unknown controller, …) are in test_cli/test_profile."""
+    (tmp_path / "broken.urdf").write_text("<robot name='x'><link")
+    inverted_urdf(tmp_path)
+    five_joint_urdf(tmp_path)
+    args, expected = BAD_INPUT[case]
+    args = [a.replace("TMP", str(tmp_path)) for a in args]
+    log_dir = tmp_path / "logs"
+    if not any(a.startswith("log.dir=") for a in args):
+        args += ["--set", f"log.dir={log_dir}"]
+    proc = hilctl("run", *args, "--duration", "0.05", cwd=tmp_path)
+    assert proc.returncode == 2, f"exit {proc.returncode}\n{proc.stdout}\n{proc.stderr}"
+    line = one_error_line(proc)
+    for text in expected:
+        assert text.replace("TMP", str(tmp_path)) in line, (text, line)
+    assert not log_dir.exists() and not list(tmp_path.rglob("*.mcap"))
+
+
+def test_a_joint_silent_before_torque_is_refused_by_the_preflight(tmp_path):
+    """Joint 3 never answers: the preflight table shows it, torque is not enabled, no log is started."""
+    proc = hilctl("run", *CAN, "--set", "emulator.faults.silent={3: 0.0}", "--set", f"log.dir={tmp_path / 'logs'}",
+                  cwd=tmp_path)
+    assert proc.returncode == 2
+    assert "preflight failed for elbow_joint: not enabling torque" in one_error_line(proc)
+    assert re.search(r"elbow\S*\s+│\s+no\b", proc.stdout), proc.stdout
+    assert not list(tmp_path.rglob("*.mcap"))
+
+
+def test_a_failed_bring_up_is_a_fault_in_the_log_and_its_report(tmp_path):
+    """Past the preflight (here skipped, as the library allows on the virtual bus), a joint that does not answer
+    the enable frames fails the bring-up: the log has no cycles, its fault event says why, so does the report."""
+    exp = emulated(tmp_path, "canbus", "emulator.faults.silent={3: 0.0}")
+    result = exp.run()
+    assert result.outcome.fault and "bring-up failed" in result.outcome.reason
+    log = read_log(result.log_path)
+    assert log.complete and len(log.k) == 0
+    assert [e["kind"] for e in log.events][:2] == ["fault", "stop"]
+    assert "joint 3 (ID 0x003) did not answer" in log.events[0]["reason"]
+    assert not any(exp.session.arm.enabled(j) for j in range(N))
+    proc = hilctl("report", str(result.log_path), "--json", "-", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert report["cycles"] == 0 and "bring-up failed" in report["faults"][0]["reason"]
+
+
+def test_a_start_outside_the_joint_limits_is_a_fault(tmp_path):
+    proc = hilctl("run", "--set", "plant.q0=[7, 0, 0, 0, 0, 0]", "--set", f"log.dir={tmp_path}", cwd=tmp_path)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert "joint 1 position 7.0000 rad outside its limits" in proc.stderr
+    (path,) = tmp_path.glob("*.mcap")
+    log = read_log(path)
+    assert log.complete and len(log.k) == 0
+    assert [e["kind"] for e in log.events] == ["start", "fault", "stop"]
+    assert "joint 1 position 7.0000 rad outside its limits" in log.events[1]["reason"]
+
+
+# --- 2. faults during a run -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("profile", CAN_PROFILES)
+def test_replies_of_the_wrong_length_stop_the_run_safely(tmp_path, profile):
+    """Joint 3's replies lose a byte from 0.5 s (emulator time): each is a typed decode error, counted
+    malformed and never taken as feedback, so the joint goes stale and the run stops."""
+    exp = emulated(tmp_path, profile, "emulator.faults.malformed={3: 0.5}")
+    result = exp.run()
+    assert_stopped_safely(exp, result, f"{STALE} 3 ")
+    assert result.replies.malformed > 0
+
+
+@pytest.mark.parametrize("profile", CAN_PROFILES)
+def test_replies_from_an_unexpected_id_stop_the_run_safely(tmp_path, profile):
+    """Joint 3 replies on the next arbitration ID from 0.5 s, which is joint 4's. MIT (Damiao) replies carry
+    the motor's ID nibble, so they are rejected as malformed; a CiA 402 TPDO carries no node ID, so it is
+    taken as a second reply of joint 4 in that cycle (counted late). Either way joint 3 goes stale."""
+    exp = emulated(tmp_path, profile, "emulator.faults.wrong_id={3: 0.5}")
+    result = exp.run()
+    assert_stopped_safely(exp, result, f"{STALE} 3 ")
+    counts = result.replies
+    assert (counts.malformed if profile == "canbus" else counts.late) > 0, counts
+
+
+@pytest.mark.parametrize("profile", CAN_PROFILES)
+def test_a_dead_emulated_arm_stops_the_run_safely(tmp_path, profile):
+    """The whole arm stops answering at 0.5 s: stale feedback stops the run and the stop sequence still
+    sends zero torque and disable to every motor (this emulated arm still hears them; a dead real one
+    relies on its own CAN-timeout watchdog, see docs/SAFETY.md)."""
+    exp = emulated(tmp_path, profile, "emulator.faults.die_at_s=0.5")
+    result = exp.run()
+    assert_stopped_safely(exp, result, STALE)
+
+
+@pytest.mark.parametrize("profile", CAN_PROFILES)
+def test_a_burst_of_late_replies_stops_the_run_safely(tmp_path, profile):
+    """From 0.5 s every reply comes 6 ms late: past the 4.1 ms reply deadline, inside the 10 ms period. Each
+    cycle waits out its deadline and counts the replies missing; the next exchange discards them as late
+    instead of taking them for fresh feedback, and the run stops on stale feedback (at 400 Hz the waiting
+    may first cost max_consecutive_overruns deadlines: that stops it too)."""
+    exp = emulated(tmp_path, profile, "emulator.faults.late_from_s=0.5", "emulator.faults.late_s=0.006")
+    result = exp.run()
+    assert_stopped_safely(exp, result, LATE)
+    assert result.replies.missing >= 10  # (replies later still, past the next exchange, are not counted late)
+
+
+def nan_from_cycle(monkeypatch, exp: Experiment, k_bad: int, joint: int) -> None:
+    """The test hook: the controller's torque turns NaN on one joint from cycle k_bad on."""
+    controller = exp.parts["controller"]
+    real, calls = controller.compute, [0]
+
+    def compute(*args):
+        tau, e, s = real(*args)
+        calls[0] += 1
+        if calls[0] > k_bad:
+            tau = tau.copy()
+            tau[joint] = np.nan
+        return tau, e, s
+
+    monkeypatch.setattr(controller, "compute", compute)
+
+
+@pytest.mark.parametrize("profile", ["sim", "canbus"])
+def test_a_non_finite_controller_torque_is_caught_before_it_is_sent(tmp_path, monkeypatch, profile):
+    """The shaper's finite check (not the driver's last line of defence) stops the run at the cycle of the
+    NaN: every logged torque is finite, and on CAN every motor is disabled."""
+    if profile == "sim":
+        exp = Experiment(load_profile(profile, [f"log.dir={tmp_path}", "duration_s=1.0"]), "e-e-nftsmc")
+    else:
+        exp = emulated(tmp_path, profile, duration=1.0)
+    nan_from_cycle(monkeypatch, exp, k_bad=50, joint=1)
+    result = exp.run()
+    assert_stopped_safely(exp, result, r"non-finite controller torque on joint\(s\) \[2\]")
+    log = read_log(result.log_path)
+    assert result.outcome.cycles == 50 and np.all(np.isfinite(log.fields["tau_applied"]))
+
+
+class _FillsUp:
+    """A file that takes `room` bytes, then fails as a full disk does."""
+
+    def __init__(self, f, room: int):
+        self._f, self.room = f, room
+
+    def write(self, data) -> int:
+        if len(data) > self.room:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        self.room -= len(data)
+        return self._f.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+
+def test_a_full_log_destination_stops_a_can_run_safely(tmp_path, monkeypatch):
+    """The log's disk fills mid-run (the test hook: hilctl.log's open gives a file with 120 kB of room): the
+    loop sees the writer's failure, stops the run and disables every motor; the error says so (the log cannot)
+    and exits 1 like any fault; the log is readable up to the failure."""
+    import builtins
+
+    import hilctl.log
+
+    def open_(path, mode="r", *args, **kwargs):
+        f = builtins.open(path, mode, *args, **kwargs)
+        return _FillsUp(f, 120_000) if "w" in mode else f
+
+    monkeypatch.setattr(hilctl.log, "open", open_, raising=False)
+    exp = emulated(tmp_path, "canbus", duration=10.0)
+    with pytest.raises(RunLogFailed) as info:
+        exp.run()
+    message = str(info.value)
+    assert "No space left on device" in message and "the run was stopped after" in message and "\n" not in message
+    assert info.value.exit_code == 1
+    arm = exp.session.arm
+    assert not any(arm.enabled(j) for j in range(N)) and arm.watchdog_trips == 0
+    (path,) = tmp_path.glob("*.mcap")
+    log = read_log(path)
+    assert not log.complete and len(log.k) > 0
+    stopped_after = int(re.search(r"stopped after (\d+) cycles", message)[1])
+    assert len(log.k) < stopped_after
+
+
+@pytest.mark.skipif(not hasattr(__import__("resource"), "RLIMIT_FSIZE"), reason="needs RLIMIT_FSIZE")
+def test_a_log_file_that_cannot_grow_stops_the_run_with_the_reason_on_screen(tmp_path):
+    """The run's file-size limit (RLIMIT_FSIZE, 400 kB) stands in for a full disk in a real `hilctl run`:
+    exit 1, the reason on one line, no traceback, and `hilctl report` recovers the cycles written before."""
+    import resource
+
+    def limit_file_size():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (400_000, 400_000))
+
+    proc = hilctl("run", "--duration", "5", "--set", f"log.dir={tmp_path}", cwd=tmp_path, preexec_fn=limit_file_size)
+    assert proc.returncode == 1, proc.stderr
+    line = one_error_line(proc)
+    assert "cannot write log" in line and "File too large" in line and "the run was stopped after" in line
+    (path,) = tmp_path.glob("*.mcap")
+    report = hilctl("report", str(path), "--json", str(tmp_path / "r.json"), cwd=tmp_path)
+    assert report.returncode == 0 and "cut short" in report.stderr
+    recovered = json.loads((tmp_path / "r.json").read_text())["cycles"]
+    assert 0 < recovered < int(re.search(r"stopped after (\d+) cycles", line)[1])
+
+
+class _AlwaysLate:
+    """The run's real-time clock, reporting every cycle as past its deadline (a machine far too slow)."""
+
+    def __init__(self, clock):
+        self._clock = clock
+
+    def wait_next(self) -> None:
+        self._clock.wait_next()
+        self._clock.overran = True
+
+    def __getattr__(self, name):
+        return getattr(self._clock, name)
+
+
+def test_consecutive_missed_deadlines_stop_the_run_safely(tmp_path):
+    exp = emulated(tmp_path, "canbus")
+    exp.parts["clock"] = _AlwaysLate(exp.parts["clock"])
+    result = exp.run()
+    assert_stopped_safely(exp, result, "10 consecutive cycles missed their deadline")
+    assert result.outcome.cycles == 11  # each cycle checks the one before: the 11th sees the 10th overrun
+
+
+# --- 3. interruptions -------------------------------------------------------------------------------------
+
+
+def test_sigterm_mid_can_run_disables_the_motors_and_closes_the_log(tmp_path):
+    """SIGTERM (a service manager, `kill`) ends a CAN run like Ctrl-C: exit 130 within a few seconds, every
+    motor disabled, the log complete with the reason."""
+    proc = start_hilctl("run", *CAN_RUN, "--duration", "30", "--set", f"log.dir={tmp_path}", cwd=tmp_path)
+    path = wait_for_log(proc, tmp_path)
+    time.sleep(1.5)  # well inside the loop
+    proc.send_signal(signal.SIGTERM)
+    try:
+        _, err = proc.communicate(timeout=5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    assert proc.returncode == 130 and "Traceback" not in err
+    log = read_log(path)
+    assert log.complete and 0 < len(log.k) < 3000
+    assert next(e for e in log.events if e["kind"] == "stop")["reason"] == "interrupted (SIGTERM)"
+    assert mit_disabled_ids(path) == {1, 2, 3, 4, 5, 6}
+
+
+@pytest.mark.parametrize("profile", ["sim", "canbus"])
+def test_after_sigkill_report_recovers_the_log(tmp_path, profile):
+    """SIGKILL cannot be caught: the log is left without its summary. `hilctl report` reads every complete
+    chunk, warns that the file was cut short and says how many cycles it recovered."""
+    extra = CAN_RUN if profile == "canbus" else []
+    proc = start_hilctl("run", *extra, "--duration", "60", "--set", f"log.dir={tmp_path}", cwd=tmp_path)
+    try:
+        path = wait_for_log(proc, tmp_path, min_bytes=150_000)  # a few chunks on disk
+    finally:
+        proc.kill()
+        proc.communicate(timeout=10)
+    assert proc.returncode == -signal.SIGKILL
+    report = hilctl("report", str(path), "--json", str(tmp_path / "r.json"), cwd=tmp_path)
+    assert report.returncode == 0, report.stderr
+    recovered = json.loads((tmp_path / "r.json").read_text())
+    assert f"was cut short; recovered {recovered['cycles']} cycles" in report.stderr
+    assert recovered["complete"] is False and recovered["cycles"] > 0
+    log = read_log(path)
+    assert len(log.k) == recovered["cycles"] and [e["kind"] for e in log.events][:1] == ["start"]
+
+
+def test_a_ctrl_c_during_the_stop_sequence_waits_until_the_motors_are_disabled(tmp_path, monkeypatch):
+    """A Ctrl-C that arrives while the motors are being shut down (here: sent by the shut-down itself) is held
+    until the sequence, the stop event and the log's closing are done, then interrupts."""
+    exp = emulated(tmp_path, "canbus", duration=0.3)
+    real, done = exp.host.shut_down, []
+
+    def shut_down(transport):
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)  # a Python-level handler would have run by now if the signal were not held
+        real(transport)
+        done.append(True)
+
+    monkeypatch.setattr(exp.host, "shut_down", shut_down)
+    with pytest.raises(KeyboardInterrupt):
+        exp.run()
+    assert done == [True]
+    assert not any(exp.session.arm.enabled(j) for j in range(N))
+    (path,) = tmp_path.glob("*.mcap")
+    log = read_log(path)
+    assert log.complete and [e["kind"] for e in log.events][-2:] == ["stop", "info"]
+    assert mit_disabled_ids(path) == {1, 2, 3, 4, 5, 6}
+
+
+# --- shaping and supervision (hilctl/safety.py), unit by unit ---------------------------------------------
+
+LIMITS = dict(tau_max=[10.0, 5.0], q_min=[-1.0, -1.0], q_max=[1.0, 1.0], v_max=[2.0, 2.0])
+
+
+def shaper(rate_limit=None) -> Shaper:
+    return Shaper(LIMITS["tau_max"], LIMITS["q_min"], LIMITS["q_max"], LIMITS["v_max"], 0.001, rate_limit)
+
+
+def test_the_shaper_limits_each_joints_torque_with_its_sign():
+    tau = shaper().shape(np.array([25.0, -7.0]), np.zeros(2), np.zeros(2))
+    assert tau.tolist() == [10.0, -5.0]
+
+
+@pytest.mark.parametrize("q, qd, tau_in, tau_out", [
+    ([1.0, -1.0], [0.0, 0.0], [3.0, -3.0], [0.0, 0.0]),  # at the limits: outward torque is cut
+    ([1.0, -1.0], [0.0, 0.0], [-3.0, 3.0], [-3.0, 3.0]),  # pushing back passes
+    ([0.0, 0.0], [2.5, -2.5], [3.0, -3.0], [0.0, 0.0]),  # over the velocity limit: only braking passes
+    ([0.0, 0.0], [2.5, -2.5], [-3.0, 3.0], [-3.0, 3.0]),
+])
+def test_the_shaper_passes_only_push_back_torque_at_a_limit(q, qd, tau_in, tau_out):
+    assert shaper().shape(np.array(tau_in), np.array(q), np.array(qd)).tolist() == tau_out
+
+
+def test_the_rate_limit_bounds_each_step_but_never_pushes_outward_at_a_limit():
+    s = shaper(rate_limit=1000.0)  # 1 N·m per 1 ms cycle
+    assert s.shape(np.array([5.0, -5.0]), np.zeros(2), np.zeros(2)).tolist() == [1.0, -1.0]
+    assert s.shape(np.array([5.0, -5.0]), np.zeros(2), np.zeros(2)).tolist() == [2.0, -2.0]
+    # Now at the upper limit: the rate limit would keep +1 N·m outward on joint 1; it is cut to zero at once.
+    assert s.shape(np.array([5.0, -5.0]), np.array([1.0, 0.0]), np.zeros(2)).tolist() == [0.0, -3.0]
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_the_shaper_refuses_a_non_finite_torque(bad):
+    from hilctl.errors import SafetyFault
+
+    with pytest.raises(SafetyFault, match=r"non-finite controller torque on joint\(s\) \[2\]"):
+        shaper().shape(np.array([0.0, bad]), np.zeros(2), np.zeros(2))
+
+
+@pytest.mark.parametrize("q, qd, e, reason", [
+    ([1.06, 0.0], [0.0, 0.0], [0.0, 0.0], "joint 1 position 1.0600 rad outside its limits"),
+    ([0.0, -1.06], [0.0, 0.0], [0.0, 0.0], "joint 2 position -1.0600 rad outside its limits"),
+    ([0.0, 0.0], [0.0, -2.6], [0.0, 0.0], "joint 2 velocity -2.600 rad/s over its limit"),
+    ([0.0, 0.0], [0.0, 0.0], [0.0, 0.25], "joint 2 tracking error 0.2500 rad over 0.2 rad"),
+    ([np.nan, 0.0], [0.0, 0.0], [0.0, 0.0], "joint 1 position is not finite"),
+    ([0.0, 0.0], [0.0, np.inf], [0.0, 0.0], "joint 2 velocity is not finite"),
+])
+def test_the_supervisor_faults_past_a_limit_and_on_non_finite_feedback(q, qd, e, reason):
+    from hilctl.errors import SafetyFault
+
+    sup = Supervisor(LIMITS["q_min"], LIMITS["q_max"], LIMITS["v_max"], 0.05, 0.5, 0.2)
+    sup.check(np.zeros(2), np.zeros(2), np.zeros(2))  # inside everything: no fault
+    sup.check(np.array([1.04, -1.04]), np.array([2.4, -2.4]), np.array([0.19, -0.19]))  # inside the margins
+    with pytest.raises(SafetyFault, match=re.escape(reason)):
+        sup.check(np.array(q), np.array(qd), np.array(e))
+
+
+# --- on screen --------------------------------------------------------------------------------------------
+
+
+def test_a_warning_with_an_exception_is_one_line_without_its_traceback():
+    """What the drivers log when a stop step fails (e.g. the bus refuses the disable frames) reaches stderr
+    as one line: `hilctl run` installs this formatter."""
+    import logging
+
+    from hilctl.cli import OneLineFormatter
+
+    try:
+        raise OSError(105, "No buffer space available")
+    except OSError:
+        record = logging.LogRecord("hilctl_drivers.mit", logging.ERROR, __file__, 1, "MIT shut-down: %s failed",
+                                   ("disabling the motors",), sys.exc_info())
+    text = OneLineFormatter().format(record)
+    assert text == ("hilctl: error: MIT shut-down: disabling the motors failed "
+                    "(OSError: [Errno 105] No buffer space available)")
