@@ -220,6 +220,21 @@ def test_mit_above_range_reaches_the_top_code(case):
     assert command_codes(pack_command(*command_with(field, x), r))[field] == top
 
 
+@fast(300)
+@given(r=ranges_st, field=st.sampled_from(["p", "v", "t"]), sign=st.sampled_from([1, -1]), data=st.data(),
+       variant=st.sampled_from(mit.VARIANTS))
+@example(r=mit.DM_J4310, field="p", sign=-1, data=None, variant="damiao")
+def test_mit_reply_beyond_range_clamps_with_its_sign(r, field, sign, data, variant):
+    """The emulated motor's reply encoder: a state beyond the motor's range reads back as that end of it."""
+    lo, hi = bounds(r, field)
+    beyond = hi if data is None else data.draw(st.one_of(st.floats(min_value=hi), st.sampled_from([1e9, math.inf])))
+    pvt = {"p": 0.0, "v": 0.0, "t": 0.0, field: sign * beyond}
+    rep = unpack_reply(pack_reply(3, pvt["p"], pvt["v"], pvt["t"], r, variant), r, variant)
+    y = {"p": rep.p, "v": rep.v, "t": rep.tau}[field]
+    end = hi if sign > 0 else lo
+    assert abs(y - end) <= tiny(lo, hi) and math.copysign(1, y) == sign
+
+
 @pytest.mark.parametrize("field", FIELD_NAMES)
 def test_mit_nan_is_refused(field):
     with pytest.raises(ValueError, match="NaN"):
@@ -403,6 +418,30 @@ def test_cia402_velocity_pdo_round_trip(counts, direction, cprs, permille):
     joint, state = drv.decode(msg)
     assert joint == 5 and state.v == pytest.approx(direction * counts / cprs)
     assert dev._drive_units(5, 0.0, state.v, 0.0)[1] == counts
+
+
+@fast(300)
+@given(x=st.one_of(st.floats(allow_nan=False), st.sampled_from([1e300, -1e300, math.inf, -math.inf])),
+       direction=st.sampled_from([1, -1]), field=st.sampled_from(["q", "v", "tau"]))
+@example(x=math.nan, direction=1, field="q")
+def test_cia402_device_units_clamp_to_their_types_and_never_wrap(x, direction, field):
+    """The emulated drive's 0x6064/0x606C/0x6077 encoders: any value fits its integer type, with its sign,
+    saturating at the type's ends; NaN reads as 0."""
+    params = dict(CIA, velocity_pdo=True, counts_per_rad_per_s=1000.0, direction=direction)
+    dev = cia402.Cia402Device(params, N)
+    q, v, tau = (x if f == field else 0.0 for f in ("q", "v", "tau"))
+    pos, vel, torque = dev._drive_units(0, q, v, tau)
+    code, (lo, hi) = {"q": (pos, (I32_MIN, I32_MAX)), "v": (vel, (I32_MIN, I32_MAX)),
+                      "tau": (torque, (I16_MIN, I16_MAX))}[field]
+    assert lo <= code <= hi and isinstance(code, int)
+    scale = {"q": CPR, "v": 1000.0, "tau": 1e6 / RATED}[field]
+    want = direction * x * scale if not math.isnan(x) else 0.0
+    if math.isnan(x):
+        assert code == 0
+    elif abs(want) > hi + 1:
+        assert code == (hi if want > 0 else lo)
+    elif abs(want) > 0.5:
+        assert math.copysign(1, code) == math.copysign(1, want)
 
 
 # ---------------------------------------------------------------------- CiA 402 statusword, EMCY
