@@ -175,11 +175,13 @@ class CanSession:
         self.arm = self.server.arm
 
     def realtime_threads(self) -> tuple[int, ...]:
-        """The threads the loop waits on, for the loop's real-time priority: the bus reader, and an
-        in-process emulated arm's threads (real motors are never starved by the host's load)."""
+        """The threads the loop waits on, for the loop's real-time priority: the bus reader, and the one
+        an in-process emulated arm answers on (real motors are never starved by the host's load). Not the
+        arm's physics: it does not block when it falls behind, and under SCHED_FIFO that would starve the
+        machine."""
         threads = self.transport.reader_threads()
         if self.server is not None:
-            threads += self.server.server.threads() + self.arm.threads()
+            threads += self.server.server.threads()
         return threads
 
     @property

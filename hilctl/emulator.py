@@ -157,10 +157,6 @@ class EmulatedArm:
         self._t0 = time.monotonic()
         self._thread.start()
 
-    def threads(self) -> tuple[int, ...]:
-        """Native ids of the threads that answer for the arm: its physics (see EmulatorServer.threads)."""
-        return (self._thread.native_id,) if self._thread.native_id is not None else ()
-
     def stop(self) -> None:
         self._stop.set()
         if self._thread.is_alive():
