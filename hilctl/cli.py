@@ -64,7 +64,7 @@ def run(
         raise HilctlError(f"{lp.source}: --emulate, --interface and --channel need a CAN profile "
                           "(plant.kind: can), e.g. --profile canbus")
     experiments = [Experiment(lp, name, emulate, interface, channel) for name in lp.profile.controllers]
-    signal.signal(signal.SIGTERM, _terminate)
+    _stop_on(signal.SIGTERM, signal.SIGHUP)
     faulted, results = False, []
     for exp in experiments:
         if exp.on_can:
@@ -95,9 +95,15 @@ def _compare_after_run(results) -> None:
     _show_comparison(datas, [analyse(d) for d in datas], None, None, folder)
 
 
+def _stop_on(*signals: signal.Signals) -> None:
+    """These signals end a run like Ctrl-C: the loop stops, the log is closed with the reason. SIGHUP too:
+    a closed terminal or a dropped ssh session must not kill hilctl with the motors enabled."""
+    for signum in signals:
+        signal.signal(signum, _terminate)
+
+
 def _terminate(signum, frame) -> None:
-    """SIGTERM ends a run like Ctrl-C: the loop stops, the log is closed with the reason."""
-    raise KeyboardInterrupt("SIGTERM")
+    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 def _progress_bar():
@@ -267,7 +273,7 @@ def emulate(
     from hilctl.profile import load_profile
 
     lp = load_profile(profile, set_ or [])
-    signal.signal(signal.SIGTERM, _terminate)
+    _stop_on(signal.SIGTERM, signal.SIGHUP)
     with serve(lp, interface, channel) as server:
         console.print(f"emulating {lp.profile.driver.name} arm of profile {lp.source.stem} on "
                       f"{server.interface}:{server.channel} — Ctrl-C to stop", highlight=False)

@@ -3,7 +3,7 @@ unsafe. docs/SAFETY.md's table names these tests (tests/test_safety_doc.py keeps
 
 CAN runs use the emulated arm on python-can's in-process virtual bus, as in tests/test_can.py. That every
 motor was disabled by hilctl is read from the emulated arm itself: all joints disabled, none of them by its
-CAN-timeout watchdog (set to 10 s here, so that it cannot stand in for a stop sequence that failed).
+CAN-timeout watchdog (see CAN_TEST_SETTINGS).
 """
 
 from __future__ import annotations
@@ -81,19 +81,19 @@ def one_error_line(proc: subprocess.CompletedProcess) -> str:
     return lines[0]
 
 
-# The emulated arm shares this process (and its GIL) with the loop. At the profiles' 400 Hz and 3 stale
+# The emulated arm shares the run's process (and its GIL) with the loop. At the profiles' 400 Hz and 3 stale
 # cycles, a loaded two-core machine now and then keeps it from answering for 7.5 ms: a genuine stale-feedback
 # fault, but one that would end a test before its injected fault. These tests run at 100 Hz and allow 10
 # stale cycles (100 ms); the reply timeout follows the period (the profiles' 1.9 ms is tuned for 400 Hz).
-# test_can.py's silent-joint test covers the shipped 3-cycle limit.
-CAN_TEST_RATE = ["rate_hz=100", "bus.reply_timeout_s=null", "safety.max_stale_cycles=10"]
+# test_can.py's silent-joint test covers the shipped 3-cycle limit. The emulated motors' own CAN-timeout
+# watchdog (0.1 s in the profiles) is out of the way (10 s): a motor disabled at the end then shows that
+# hilctl's stop sequence disabled it, not the watchdog.
+CAN_TEST_SETTINGS = ["rate_hz=100", "bus.reply_timeout_s=null", "safety.max_stale_cycles=10",
+                     "emulator.watchdog_s=10"]
 
 
 def emulated(tmp_path: Path, profile: str, *overrides: str, duration: float = 1.5) -> Experiment:
-    """An emulated CAN run with CAN_TEST_RATE whose motors' own watchdog (0.1 s in the profiles) is out of the
-    way (10 s), so that a disabled motor at the end shows hilctl's stop sequence at work, not the watchdog's."""
-    lp = load_profile(profile, [f"log.dir={tmp_path}", f"duration_s={duration}", *CAN_TEST_RATE,
-                                "emulator.watchdog_s=10", *overrides])
+    lp = load_profile(profile, [f"log.dir={tmp_path}", f"duration_s={duration}", *CAN_TEST_SETTINGS, *overrides])
     return Experiment(lp, "e-e-nftsmc", emulate=True)
 
 
@@ -139,7 +139,7 @@ def inverted_urdf(tmp_path: Path) -> Path:
 # --- 1. bad input: one line naming what and where, exit 2, no traceback, no log --------------------------
 
 CAN = ["-p", "canbus", "--emulate", "--yes"]
-CAN_RUN = [*CAN, *(arg for key in CAN_TEST_RATE for arg in ("--set", key))]
+CAN_RUN = [*CAN, *(arg for key in CAN_TEST_SETTINGS for arg in ("--set", key))]
 BAD_INPUT = {
     # id: (arguments, texts the error line must contain); TMP is replaced by the test's folder
     "wrong-type": (["--set", "rate_hz=fast"], ["--set rate_hz=fast", "valid number"]),
@@ -389,22 +389,23 @@ def test_consecutive_missed_deadlines_stop_the_run_safely(tmp_path):
 # --- 3. interruptions -------------------------------------------------------------------------------------
 
 
-def test_sigterm_mid_can_run_disables_the_motors_and_closes_the_log(tmp_path):
-    """SIGTERM (a service manager, `kill`) ends a CAN run like Ctrl-C: exit 130 within a few seconds, every
-    motor disabled, the log complete with the reason."""
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP], ids=["SIGTERM", "SIGHUP"])
+def test_sigterm_or_sighup_mid_can_run_disables_the_motors_and_closes_the_log(tmp_path, sig):
+    """SIGTERM (a service manager, `kill`) and SIGHUP (a closed terminal, a dropped ssh session) end a CAN run
+    like Ctrl-C: exit 130 within a few seconds, every motor disabled, the log complete with the reason."""
     proc = start_hilctl("run", *CAN_RUN, "--duration", "30", "--set", f"log.dir={tmp_path}", cwd=tmp_path)
     path = wait_for_log(proc, tmp_path)
     time.sleep(1.5)  # well inside the loop
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(sig)
     try:
         _, err = proc.communicate(timeout=5)
     except subprocess.TimeoutExpired:
         proc.kill()
         raise
-    assert proc.returncode == 130 and "Traceback" not in err
+    assert proc.returncode == 130 and "Traceback" not in err, err
     log = read_log(path)
     assert log.complete and 0 < len(log.k) < 3000
-    assert next(e for e in log.events if e["kind"] == "stop")["reason"] == "interrupted (SIGTERM)"
+    assert next(e for e in log.events if e["kind"] == "stop")["reason"] == f"interrupted ({sig.name})"
     assert mit_disabled_ids(path) == {1, 2, 3, 4, 5, 6}
 
 
