@@ -5,6 +5,7 @@ Heavy modules (numpy, Pinocchio, mcap) are imported inside the commands so `hilc
 
 from __future__ import annotations
 
+import logging
 import signal
 import sys
 from pathlib import Path
@@ -67,7 +68,7 @@ def run(
 
     if cache_is_cold():
         console.print("[dim]First run after installing: compiling the control kernels (≈ 10 s, once).[/dim]")
-    signal.signal(signal.SIGTERM, _terminate)
+    _stop_on(signal.SIGTERM, signal.SIGHUP)
     faulted, results = False, []
     for exp in experiments:
         if exp.on_can:
@@ -98,9 +99,15 @@ def _compare_after_run(results) -> None:
     _show_comparison(datas, [analyse(d) for d in datas], None, None, folder)
 
 
+def _stop_on(*signals: signal.Signals) -> None:
+    """These signals end a run like Ctrl-C: the loop stops, the log is closed with the reason. SIGHUP too:
+    a closed terminal or a dropped ssh session must not kill hilctl with the motors enabled."""
+    for signum in signals:
+        signal.signal(signum, _terminate)
+
+
 def _terminate(signum, frame) -> None:
-    """SIGTERM ends a run like Ctrl-C: the loop stops, the log is closed with the reason."""
-    raise KeyboardInterrupt("SIGTERM")
+    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 def _progress_bar():
@@ -158,7 +165,7 @@ def _load_report(path: Path, transient: float | None, band: float):
     log = read_log(path)
     if not log.complete:
         err_console.print(f"[yellow]warning: {path} was cut short; recovered {len(log.k)} cycles from its "
-                          "complete chunks[/yellow]", highlight=False)
+                          "complete chunks[/yellow]", highlight=False, soft_wrap=True)
     return log, analyse(log, transient, band)
 
 
@@ -270,7 +277,7 @@ def emulate(
     from hilctl.profile import load_profile
 
     lp = load_profile(profile, set_ or [])
-    signal.signal(signal.SIGTERM, _terminate)
+    _stop_on(signal.SIGTERM, signal.SIGHUP)
     with serve(lp, interface, channel) as server:
         console.print(f"emulating {lp.profile.driver.name} arm of profile {lp.source.stem} on "
                       f"{server.interface}:{server.channel} — Ctrl-C to stop", highlight=False)
@@ -304,7 +311,26 @@ def profiles() -> None:
     console.print(table)
 
 
+class OneLineFormatter(logging.Formatter):
+    """A warning from a driver or a library as one line on stderr: an exception's type and message,
+    never its traceback (the stop sequence logs what it could not do and goes on)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        text = f"hilctl: {record.levelname.lower()}: {record.getMessage()}"
+        if record.exc_info and record.exc_info[1] is not None:
+            exc = record.exc_info[1]
+            text += f" ({type(exc).__name__}: {exc})"
+        return " ".join(text.split("\n"))
+
+
+def _log_to_stderr() -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(OneLineFormatter())
+    logging.basicConfig(level=logging.WARNING, handlers=[handler], force=True)
+
+
 def main() -> None:
+    _log_to_stderr()
     try:
         app()
     except HilctlError as exc:
