@@ -529,3 +529,34 @@ def test_a_warning_with_an_exception_is_one_line_without_its_traceback():
     text = OneLineFormatter().format(record)
     assert text == ("hilctl: error: MIT shut-down: disabling the motors failed "
                     "(OSError: [Errno 105] No buffer space available)")
+
+
+_COMPILED_AT_ENABLE = """
+import sys
+from hilctl import controllers, observers, safety, stats, trajectory
+from hilctl.experiment import Experiment
+from hilctl.plants.can import CanPlant
+from hilctl.plants.sim import SimPlant
+from hilctl.profile import load_profile
+
+kernels = (observers.ekf_step, controllers.nftsmc_command, safety.first_violation, safety.shape_torque,
+           trajectory.sample_sine, stats.accumulate)
+for plant in (SimPlant, CanPlant):
+    def start_and_look(self, start=plant.start):
+        print("uncompiled at enable:", [k.__name__ for k in kernels if not k.signatures])
+        return start(self)
+    plant.start = start_and_look
+lp = load_profile(sys.argv[1], [f"log.dir={sys.argv[2]}", "duration_s=0.05"])
+Experiment(lp, "e-e-nftsmc", emulate=sys.argv[1] != "sim").run()
+"""
+
+
+@pytest.mark.parametrize("profile", ["sim", "canbus"])
+def test_kernels_are_compiled_before_the_first_enable(tmp_path, profile):
+    """A fresh interpreter compiles (or loads from the cache) every compute kernel before the plant is
+    started, so no first cycle of an enabled arm waits for Numba. Fresh, because a kernel compiled by an
+    earlier test in this process would hide the fault."""
+    proc = subprocess.run([sys.executable, "-c", _COMPILED_AT_ENABLE, profile, str(tmp_path)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "uncompiled at enable: []" in proc.stdout, proc.stdout
