@@ -186,13 +186,27 @@ PLOT_HELP = "Write PNG figures (tracking, error, torque, disturbance, error bars
 
 @app.command()
 def report(
-    log: Path = typer.Argument(..., help="A run log (.mcap) written by `hilctl run`."),
+    log: Path = typer.Argument(..., help="A run log (.mcap) written by `hilctl run`, or a sweep's folder."),
     json_out: str | None = typer.Option(None, "--json", metavar="FILE", help=JSON_HELP),
     plot: Path | None = typer.Option(None, "--plot", metavar="DIR", help=PLOT_HELP),
     transient: float | None = typer.Option(None, "--transient", min=0.0, help=TRANSIENT_HELP),
     band: float = typer.Option(1e-3, "--band", min=0.0, help=BAND_HELP),
+    metric: str | None = typer.Option(None, "--metric", help="Sweeps: the metric summarised (default "
+                                                             "mean_abs_e_after; the keys of `report --json`)."),
+    joint: str | None = typer.Option(None, "--joint", help="Sweeps: one number per point from the metric's "
+                                                           "joints: mean (default), max, or a joint's number or name."),
 ) -> None:
-    """Error, torque, observer and timing statistics of one run, per joint."""
+    """Error, torque, observer and timing statistics of one run, per joint; or, for a sweep's folder,
+    each strategy and parameter set over its seeds (mean ± std, worst case), the best point and figures."""
+    from hilctl.sweep_report import is_sweep
+
+    if is_sweep(log):
+        if transient is not None:
+            raise HilctlError("--transient applies to a log; a sweep's metrics use each point's transient_s")
+        _report_sweep(log, metric or "mean_abs_e_after", joint or "mean", json_out, plot)
+        return
+    if metric is not None or joint is not None:
+        raise HilctlError(f"--metric and --joint apply to a sweep's folder; {log} is not one")
     from hilctl.render import report_view
 
     data, rep = _load_report(log, transient, band)
@@ -204,6 +218,97 @@ def report(
         from hilctl.plots import report_figures
 
         _print_figures(report_figures(data, plot, rep.error_reference, rep.transient_s))
+
+
+def _report_sweep(folder: Path, metric: str, joint: str, json_out: str | None, plot: Path | None) -> None:
+    from hilctl.sweep_report import figures, summarise, summary_view
+
+    summary = summarise(folder, metric, joint)
+    if json_out != "-":
+        console.print(summary_view(summary))
+    if json_out is not None:
+        _write_json(json_out, summary.to_json())
+    if plot is not None:
+        _print_figures(figures(summary, plot))
+
+
+@app.command()
+def sweep(
+    sweep_file: Path | None = typer.Argument(None, help="A sweep file (YAML): profile, controllers, seeds, set, "
+                                                        "grid, random. Options below add to it or replace it."),
+    profile: str | None = typer.Option(None, "--profile", "-p", help="Profile name or YAML path (default sim)."),
+    set_: list[str] | None = typer.Option(None, "--set", metavar="KEY=VALUE", help="Override a profile key "
+                                                                                  "for every point (repeatable)."),
+    grid: list[str] | None = typer.Option(
+        None, "--grid", metavar="KEY=V1,V2,…",
+        help="Sweep a profile key over these values (YAML, comma-separated; repeatable: the grid is the product)."),
+    random_: list[str] | None = typer.Option(
+        None, "--random", metavar="KEY=DIST", help="Sample a key at random: uniform:LO:HI, loguniform:LO:HI or "
+                                                   "int:LO:HI (repeatable; each sample draws every key)."),
+    samples: int | None = typer.Option(None, "--samples", min=1, help="Random samples (default 10)."),
+    sample_seed: int | None = typer.Option(None, "--sample-seed", min=0, help="Seed of the random samples "
+                                                                              "(default 0)."),
+    seeds: str | None = typer.Option(None, "--seeds", help="Noise seeds of every point: N (0…N−1), A..B or a,b,c "
+                                                           "(default: the profile's seed)."),
+    controller: list[str] | None = typer.Option(None, "--controller", "-c", help="Strategies to sweep "
+                                                "(repeatable; default: the profile's controllers)."),
+    duration: float | None = typer.Option(None, "--duration", help="Run length of every point in s."),
+    no_logs: bool = typer.Option(False, "--no-logs", help="Metrics only: keep each point's cycles in memory "
+                                                          "instead of writing its MCAP log (same numbers)."),
+    backend: str = typer.Option("local", "--backend", help="local (worker processes) or dask (Dask distributed: "
+                                                           "a local cluster, or the scheduler at --address)."),
+    workers: int | None = typer.Option(None, "--workers", "-j", min=1, help="Worker processes (default: every "
+                                                                            "core); not used with --address."),
+    address: str | None = typer.Option(None, "--address", help="Dask scheduler, e.g. tcp://10.0.0.5:8786."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="The sweep's folder (default: "
+                                                              "<log.dir>/sweep-<profile>-<id>)."),
+) -> None:
+    """Run a profile over a grid or random samples of its keys, each strategy and many seeds: one row per
+    point in the folder's results.csv, written as points finish. Running the same sweep again skips the
+    points already finished. `hilctl report FOLDER` summarises it."""
+    import time
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from hilctl.sweep import default_workers, open_folder, plan, run_sweep, spec_from
+    from hilctl.sweep_report import summarise, summary_view
+
+    if backend not in ("local", "dask"):
+        raise HilctlError(f"--backend {backend}: expected local or dask")
+    if address is not None and backend != "dask":
+        raise HilctlError("--address needs --backend dask")
+    spec = spec_from(sweep_file, profile, set_ or [], grid or [], random_ or [], samples, sample_seed, seeds,
+                     controller, duration)
+    plan_ = plan(spec)
+    folder = open_folder(plan_, out, no_logs)
+    todo = len(plan_.points) - len(folder.finished)
+    n_workers = min(workers or default_workers(), max(todo, 1))
+    where = f"Dask scheduler at {address}" if address else f"{backend} backend, {n_workers} workers"
+    console.print(f"sweep [bold]{folder.path}[/bold]: {len(plan_.points)} points"
+                  + (f", {len(folder.finished)} already finished" if folder.finished else "")
+                  + f"; {where}", highlight=False)
+    signal.signal(signal.SIGTERM, _terminate)
+    columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("{task.fields[rate]}"), TimeElapsedColumn())
+    with Progress(*columns, console=console) as bar:
+        task = bar.add_task(f"sweep {plan_.id}", total=todo, rate="")
+        started, simulated = time.perf_counter(), [0.0]
+
+        def done(point, result) -> None:
+            simulated[0] += result.simulated_s
+            bar.update(task, advance=1, rate=f"{simulated[0] / (time.perf_counter() - started):.1f} sim s/s")
+
+        try:
+            outcome = run_sweep(plan_, folder, no_logs, backend, workers, address, done)
+        except KeyboardInterrupt:
+            bar.stop()
+            err_console.print(f"hilctl: sweep interrupted; the points finished are kept in {folder.path}: "
+                              "run the same command again to resume", highlight=False)
+            raise typer.Exit(130) from None
+    console.print(f"{outcome.ran} points run ({outcome.faulted} stopped by a fault), {outcome.simulated_s:.1f} "
+                  f"simulated s in {outcome.wall_s:.1f} s wall; table: [bold]{folder.path / 'results.csv'}[/bold]",
+                  highlight=False)
+    console.print(summary_view(summarise(folder.path)))
 
 
 @app.command()

@@ -135,6 +135,7 @@ class RunResult:
     simulated_s: float
     replies: object = None  # CAN runs: hilctl.plants.can.ReplyCounts
     notes: list[str] = field(default_factory=list)  # what real-time tuning could not do
+    log: object = None  # what wrote the log (a RunLog, or the in-memory log of a sweep without logs)
 
 
 def log_path_for(log_dir: Path, profile_name: str, controller: str, now: datetime) -> Path:
@@ -233,21 +234,24 @@ class Experiment:
         if self.session is not None:
             self.session.close()
 
-    def run(self, progress: Callable[[int], None] | None = None) -> RunResult:
+    def run(self, progress: Callable[[int], None] | None = None, log_path: Path | None = None,
+            log_type: type = RunLog) -> RunResult:
+        """log_path: where the log goes (default: a new time-stamped name in log.dir); log_type: what
+        writes it, RunLog or anything with its interface (a sweep's in-memory log)."""
         lp, p = self.lp, self.lp.profile
         if self.on_can:
             self.connect()
             if self.session.needs_consent and not self.consented:
                 self.close()
                 raise HilctlError("torque on a real bus needs the preflight and consent first (hilctl run)")
-        path = log_path_for(Path(p.log.dir), lp.source.stem, self.controller, datetime.now(timezone.utc))
+        path = log_path or log_path_for(Path(p.log.dir), lp.source.stem, self.controller, datetime.now(timezone.utc))
         started = time.perf_counter()
         metadata = run_metadata(lp, self.controller, self.observer_kind, self.robot, self.tau_max)
         if self.on_can:
             metadata |= {"bus": f"{self.session.interface}:{self.session.channel}", "driver": p.driver.name,
                          "bus_load": f"{self.bus_load:.3f}", "emulated": str(self.emulate).lower()}
         try:
-            log = RunLog(path, self.robot.n, self.plant.has_truth, metadata, lossless=not self.on_can,
+            log = log_type(path, self.robot.n, self.plant.has_truth, metadata, lossless=not self.on_can,
                          extra_topics=(TIMING_TOPIC, FRAMES_TOPIC) if self.on_can else ())
         except BaseException:
             self.close()  # nothing was enabled yet; release the bus and the emulated arm
@@ -299,6 +303,7 @@ class Experiment:
             simulated_s=outcome.cycles * self.dt,
             replies=None if not self.on_can else self.session.transport.counts,
             notes=notes,
+            log=log,
         )
 
 

@@ -1,0 +1,304 @@
+"""`hilctl report SWEEP_DIR`: a sweep's results table summarised over seeds, and its figures.
+
+A group is one strategy at one set of parameter values; its seeds are the repetitions. For one metric
+(one number per point: the mean over joints, the worst joint, or one joint) each group gets the mean,
+the sample standard deviation and the worst case (metrics are lower-is-better, so the largest) over
+the seeds whose run completed; a run stopped by a safety fault counts as a fault, not as a value. The
+best point is the group of lowest mean among those without a fault.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from rich.console import Group as RichGroup
+from rich.markup import escape
+from rich.table import Table
+from rich.text import Text
+
+from hilctl.errors import HilctlError
+from hilctl.plots import DPI, PNG_COMPRESS_LEVEL, RUN_COLORS
+from hilctl.render import SHOWN, short_joint
+from hilctl.report import METRICS, OBSERVER_METRICS
+from hilctl.sweep import MANIFEST, TABLE, columns, read_manifest, read_rows
+
+AGGREGATES = ("mean", "max")  # over joints; or a joint's number or name
+
+
+@dataclass
+class GroupStats:
+    controller: str
+    params: dict[str, str]  # swept key → value as in the table
+    seeds: list[int]  # every finished seed
+    values: np.ndarray  # the metric of each completed seed
+    value_seeds: list[int]
+    faults: int
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.values)) if len(self.values) else math.nan
+
+    @property
+    def std(self) -> float:
+        return float(np.std(self.values, ddof=1)) if len(self.values) > 1 else math.nan
+
+    @property
+    def worst(self) -> float:
+        return float(np.max(self.values)) if len(self.values) else math.nan
+
+    @property
+    def worst_seed(self) -> int | None:
+        ok = np.isfinite(self.values)
+        return self.value_seeds[int(np.argmax(np.where(ok, self.values, -np.inf)))] if ok.any() else None
+
+    def to_json(self) -> dict:
+        return {"controller": self.controller, "params": {k: _number(v) for k, v in self.params.items()},
+                "seeds": len(self.seeds), "completed": len(self.values), "faults": self.faults,
+                "mean": _finite(self.mean), "std": _finite(self.std), "worst": _finite(self.worst),
+                "worst_seed": self.worst_seed}
+
+
+@dataclass
+class SweepSummary:
+    folder: Path
+    manifest: dict
+    metric: str
+    joint: str  # "mean", "max" or a joint's name
+    rows: list[dict[str, str]]
+    groups: list[GroupStats]
+
+    @property
+    def best(self) -> GroupStats | None:
+        ok = [g for g in self.groups if g.faults == 0 and len(g.values) and np.isfinite(g.mean)]
+        return min(ok, key=lambda g: g.mean) if ok else None
+
+    @property
+    def params(self) -> list[str]:
+        return list(self.manifest["params"])
+
+    def point_values(self) -> np.ndarray:
+        """The metric of every row (NaN for a faulted run), in table order."""
+        return np.array([_point_value(r, self.metric, self.joint, self.manifest["joints"]) if _completed(r)
+                         else math.nan for r in self.rows])
+
+    def to_json(self) -> dict:
+        best = self.best
+        return {"sweep": str(self.folder), "id": self.manifest["sweep"], "points": self.manifest.get("points"),
+                "finished": len(self.rows), "metric": self.metric, "description": _describe_metric(self.metric),
+                "joint": self.joint, "params": self.params, "groups": [g.to_json() for g in self.groups],
+                "best": None if best is None else best.to_json()}
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def _number(text: str):
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def _completed(row: dict[str, str]) -> bool:
+    return row["outcome"] == "completed"
+
+
+def _describe_metric(metric: str) -> str:
+    return {**METRICS, **OBSERVER_METRICS}[metric]
+
+
+def _joint_choice(joint: str, joints: list[str]) -> str:
+    if joint in AGGREGATES:
+        return joint
+    names = [short_joint(j) for j in joints]
+    if joint.isdigit() and 1 <= int(joint) <= len(joints):
+        return joints[int(joint) - 1]
+    for name, short in zip(joints, names, strict=True):
+        if joint in (name, short):
+            return name
+    raise HilctlError(f"--joint {joint}: expected mean, max, a joint number 1–{len(joints)} or a name "
+                      f"({', '.join(names)})")
+
+
+def _point_value(row: dict[str, str], metric: str, joint: str, joints: list[str]) -> float:
+    values = np.array([float(row[f"{metric}.j{j + 1}"]) for j in range(len(joints))])
+    if joint == "mean":
+        return float(np.mean(values))
+    if joint == "max":
+        return float(np.max(values))
+    return float(values[joints.index(joint)])
+
+
+def _sort_key(value: str):
+    number = _number(value)
+    return (0, number, "") if isinstance(number, (int, float)) else (1, 0, value)
+
+
+def summarise(folder: Path, metric: str = "mean_abs_e_after", joint: str = "mean") -> SweepSummary:
+    manifest = read_manifest(folder)
+    if metric not in METRICS and metric not in OBSERVER_METRICS:
+        raise HilctlError(f"--metric {metric}: unknown; one of {', '.join([*METRICS, *OBSERVER_METRICS])}")
+    joints = list(manifest["joints"])
+    joint = _joint_choice(joint, joints)
+    header = columns(list(manifest["params"]), len(joints))
+    rows = [dict(zip(header, r, strict=True)) for r in read_rows(folder / TABLE, header)]
+    if not rows:
+        raise HilctlError(f"{folder / TABLE}: no finished points yet (run the sweep, or resume it)")
+    order = {c: i for i, c in enumerate(manifest["controllers"])}
+    params = list(manifest["params"])
+    grouped: dict[tuple, GroupStats] = {}
+    for r in rows:
+        key = (r["controller"], *(r[p] for p in params))
+        g = grouped.setdefault(key, GroupStats(r["controller"], {p: r[p] for p in params}, [], np.zeros(0), [], 0))
+        g.seeds.append(int(r["seed"]))
+        if _completed(r):
+            g.values = np.append(g.values, _point_value(r, metric, joint, joints))
+            g.value_seeds.append(int(r["seed"]))
+        else:
+            g.faults += 1
+    groups = sorted(grouped.values(), key=lambda g: (order.get(g.controller, len(order)), g.controller,
+                                                    *(_sort_key(g.params[p]) for p in params)))
+    rows.sort(key=lambda r: (order.get(r["controller"], len(order)), *(_sort_key(r[p]) for p in params),
+                             int(r["seed"])))
+    return SweepSummary(folder, manifest, metric, joint, rows, groups)
+
+
+# --- the table for people ---------------------------------------------------------------------------
+
+
+def _scaled(metric: str) -> tuple[str, float, str, int]:
+    return SHOWN[metric]
+
+
+def _joint_text(joint: str) -> str:
+    return {"mean": "mean over joints", "max": "worst joint"}.get(joint, f"joint {short_joint(joint)}")
+
+
+def summary_view(s: SweepSummary) -> RichGroup:
+    label, scale, unit, decimals = _scaled(s.metric)
+    m = s.manifest
+
+    def fmt(x: float) -> str:
+        return "—" if not np.isfinite(x) else f"{x * scale:.{decimals}f}"
+
+    total = m.get("points")
+    table = Table(title=f"sweep {m['sweep']} · {label} ({unit}), {_joint_text(s.joint)} · over seeds",
+                  title_justify="left",
+                  caption=f"{len(s.rows)} of {total} points finished; std: sample standard deviation; "
+                          "worst: the largest (every metric is lower-is-better)", caption_justify="left")
+    table.add_column("strategy", no_wrap=True)
+    for p in s.params:
+        table.add_column(p, justify="right")
+    for head in ("seeds", "mean", "± std", "worst", "worst seed", "faults"):
+        table.add_column(head, justify="right")
+    best = s.best
+    for g in s.groups:
+        table.add_row(g.controller, *(escape(g.params[p]) for p in s.params), str(len(g.seeds)), fmt(g.mean),
+                      fmt(g.std), fmt(g.worst), "—" if g.worst_seed is None else str(g.worst_seed),
+                      str(g.faults) if g.faults else "", style="bold" if g is best else None)
+    parts = [Text(f"{escape(str(s.folder))}: profile {m.get('profile')}, {', '.join(m['controllers'])}; "
+                  f"{len(m['seeds'])} seeds ({_seed_text(m['seeds'])})", style="dim"), table]
+    if best is None:
+        parts.append(Text("best point: none (every group has a fault or no completed run)"))
+    else:
+        where = ", ".join(f"{p}={best.params[p]}" for p in s.params)
+        parts.append(Text(f"best point: {best.controller}" + (f" at {where}" if where else "")
+                          + f": {label} {fmt(best.mean)} ± {fmt(best.std)} {unit}, worst {fmt(best.worst)}"))
+    return RichGroup(*parts)
+
+
+def _seed_text(seeds: list[int]) -> str:
+    if len(seeds) > 2 and seeds == list(range(seeds[0], seeds[-1] + 1)):
+        return f"{seeds[0]}…{seeds[-1]}"
+    return ", ".join(map(str, seeds))
+
+
+# --- figures ----------------------------------------------------------------------------------------
+
+
+def _figure(title: str) -> Figure:
+    fig = Figure(figsize=(9.0, 5.5), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    fig.suptitle(title, fontsize=12)
+    return fig
+
+
+def _save(fig: Figure, out_dir: Path, name: str) -> Path:
+    path = out_dir / name
+    fig.savefig(path, dpi=DPI, format="png", pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
+    return path
+
+
+def _file_part(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text)
+
+
+def figures(s: SweepSummary, out_dir: Path) -> list[Path]:
+    """sweep-METRIC-vs-PARAM.png for each swept parameter (every seed as a dot; on grid parameters the
+    mean ± std over seeds as a line) and sweep-METRIC-box.png (each strategy over all its points)."""
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise HilctlError(f"cannot write figures to {out_dir}: {exc.strerror}") from None
+    label, scale, unit, _ = _scaled(s.metric)
+    ylabel = f"{label}, {_joint_text(s.joint)} [{unit}]"
+    values = s.point_values() * scale
+    controllers = list(dict.fromkeys(r["controller"] for r in s.rows))
+    colors = {c: RUN_COLORS[i % len(RUN_COLORS)] for i, c in enumerate(controllers)}
+    grid_keys = set(s.manifest.get("grid") or {})
+    seeds = len(s.manifest["seeds"])
+    paths = []
+    for p in s.params:
+        raw = [r[p] for r in s.rows]
+        numeric = all(isinstance(_number(v), (int, float)) for v in raw)
+        categories = sorted(set(raw), key=_sort_key)
+        x = np.array([float(v) for v in raw]) if numeric else np.array([categories.index(v) for v in raw], float)
+        others = [q for q in s.params if q != p]
+        fig = _figure(f"{label} against {p}" + (f" (pooled over {', '.join(others)})" if others else ""))
+        ax = fig.subplots()
+        for c in controllers:
+            mine = np.array([r["controller"] == c for r in s.rows]) & np.isfinite(values)
+            ax.scatter(x[mine], values[mine], s=14, alpha=0.35, color=colors[c], linewidths=0)
+            if p in grid_keys:
+                xs = np.unique(x[mine])
+                means = [values[mine & (x == v)].mean() for v in xs]
+                stds = [values[mine & (x == v)].std(ddof=1) if (mine & (x == v)).sum() > 1 else 0.0 for v in xs]
+                ax.errorbar(xs, means, yerr=stds, color=colors[c], marker="o", capsize=3, linewidth=1.5,
+                            label=f"{c} (mean ± std over {seeds} seeds)")
+            else:
+                ax.plot([], [], "o", color=colors[c], label=c)
+        if numeric and x.min() > 0 and x.max() / x.min() >= 30:
+            ax.set_xscale("log")
+        if not numeric:
+            ax.set_xticks(range(len(categories)), categories)
+        ax.set_xlabel(p)
+        ax.set_ylabel(ylabel)
+        ax.grid(True, alpha=0.3, linewidth=0.6)
+        ax.legend(frameon=False, fontsize=9)
+        paths.append(_save(fig, out_dir, f"sweep-{s.metric}-vs-{_file_part(p)}.png"))
+    fig = _figure(f"{label} per strategy, over every seed" + (" and parameter value" if s.params else ""))
+    ax = fig.subplots()
+    data = [values[np.array([r["controller"] == c for r in s.rows]) & np.isfinite(values)] for c in controllers]
+    box = ax.boxplot(data, showmeans=True, patch_artist=True)
+    ax.set_xticks(range(1, len(controllers) + 1), [f"{c}\n({len(d)} runs)" for c, d in zip(controllers, data,
+                                                                                           strict=True)])
+    for patch, c in zip(box["boxes"], controllers, strict=True):
+        patch.set_facecolor(colors[c])
+        patch.set_alpha(0.45)
+    ax.set_ylabel(ylabel)
+    ax.grid(True, axis="y", alpha=0.3, linewidth=0.6)
+    paths.append(_save(fig, out_dir, f"sweep-{s.metric}-box.png"))
+    return paths
+
+
+def is_sweep(path: Path) -> bool:
+    return path.is_dir() and (path / MANIFEST).is_file()
