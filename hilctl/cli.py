@@ -282,12 +282,15 @@ def sweep(
     plan_ = plan(spec)
     folder = open_folder(plan_, out, no_logs)
     todo = len(plan_.points) - len(folder.finished)
-    n_workers = min(workers or default_workers(), max(todo, 1))
+    n_workers = min(workers or default_workers(), todo)
     where = f"Dask scheduler at {address}" if address else f"{backend} backend, {n_workers} workers"
     console.print(f"sweep [bold]{folder.path}[/bold]: {len(plan_.points)} points"
                   + (f", {len(folder.finished)} already finished" if folder.finished else "")
-                  + f"; {where}", highlight=False)
+                  + (f"; {where}" if todo else ": nothing left to run"), highlight=False)
     signal.signal(signal.SIGTERM, _terminate)
+    if todo == 0:
+        console.print(summary_view(summarise(folder.path)))
+        return
     columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[rate]}"), TimeElapsedColumn())
     with Progress(*columns, console=console) as bar:

@@ -203,6 +203,8 @@ def read_sweep_file(path: Path) -> SweepSpec:
         msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
         raise ProfileError(f"{path}: {key}: {msg}") from None
     spec = SweepSpec(source=path, file_sets=dict(f.set), duration_s=f.duration_s, controllers=f.controllers)
+    if f.controllers is not None:
+        spec.labels["controllers"] = f"{path}: controllers"
     if f.profile is not None:
         beside = path.parent / f.profile
         spec.profile = str(beside) if beside.suffix in (".yaml", ".yml") and beside.is_file() else f.profile
@@ -321,23 +323,26 @@ def plan(spec: SweepSpec) -> Sweep:
     points: list[Point] = []
     seen: dict[str, Point] = {}
     joints: list[str] = []
-    seeds: list[int] = []
-    controllers: list[str] = []
-    lp = None
+    resolved_combos = []
     for combo in _combinations(spec):
         options = {k: (spec.labels.get(k, f"set.{k}"), v) for k, v in spec.file_sets.items()}
         options |= {k: (f"{spec.labels[k]}: value {v!r}", v) for k, v in combo.items()}
         if spec.duration_s is not None:
             options["duration_s"] = (f"--duration {spec.duration_s}", spec.duration_s)
         if spec.controllers is not None:
-            options["controllers"] = (f"--controller {','.join(spec.controllers)}", spec.controllers)
+            options["controllers"] = (spec.labels.get("controllers", f"--controller {','.join(spec.controllers)}"),
+                                      spec.controllers)
         lp = load_profile(spec.profile, spec.sets, options)
         if lp.profile.plant.kind != "sim":
             raise ProfileError(f"{lp.source}: plant.kind = {lp.profile.plant.kind!r}: sweeps run simulated "
                                "profiles only (many runs at once, never on an arm)")
-        seeds = spec.seeds if spec.seeds is not None else [lp.profile.seed]
-        controllers = list(lp.profile.controllers)
-        for controller in controllers:
+        resolved_combos.append(lp)
+    lp = resolved_combos[0]
+    seeds = spec.seeds if spec.seeds is not None else [lp.profile.seed]
+    controllers = list(lp.profile.controllers)  # the same for every combination: controllers is not swept
+    # Points in the order a table reads best: strategy, then each axis, then seed.
+    for controller in controllers:
+        for lp in resolved_combos:
             resolved = lp.profile.model_copy(deep=True)
             resolved.controllers = [controller]
             if resolved.robot.urdf not in BUILTIN_MODELS:  # so that points/ID.yaml runs from anywhere
@@ -785,6 +790,7 @@ def spec_from(file: Path | None, profile: str | None, sets: list[str], grid: lis
         if unknown:
             raise ProfileError(f"--controller {unknown[0]}: unknown strategy; known: {', '.join(PRESETS)}")
         spec.controllers = list(controllers)
+        spec.labels["controllers"] = f"--controller {','.join(controllers)}"
     if duration_s is not None:
         spec.duration_s = duration_s
     return spec

@@ -15,15 +15,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 from rich.console import Group as RichGroup
 from rich.markup import escape
 from rich.table import Table
 from rich.text import Text
 
 from hilctl.errors import HilctlError
-from hilctl.plots import DPI, PNG_COMPRESS_LEVEL, RUN_COLORS
 from hilctl.render import SHOWN, short_joint
 from hilctl.report import METRICS, OBSERVER_METRICS
 from hilctl.sweep import MANIFEST, TABLE, columns, read_manifest, read_rows
@@ -225,14 +222,21 @@ def _seed_text(seeds: list[int]) -> str:
 # --- figures ----------------------------------------------------------------------------------------
 
 
-def _figure(title: str) -> Figure:
+def _figure(title: str):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from hilctl.plots import DPI
+
     fig = Figure(figsize=(9.0, 5.5), dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
     fig.suptitle(title, fontsize=12)
     return fig
 
 
-def _save(fig: Figure, out_dir: Path, name: str) -> Path:
+def _save(fig, out_dir: Path, name: str) -> Path:
+    from hilctl.plots import DPI, PNG_COMPRESS_LEVEL
+
     path = out_dir / name
     fig.savefig(path, dpi=DPI, format="png", pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
     return path
@@ -249,6 +253,8 @@ def figures(s: SweepSummary, out_dir: Path) -> list[Path]:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise HilctlError(f"cannot write figures to {out_dir}: {exc.strerror}") from None
+    from hilctl.plots import RUN_COLORS
+
     label, scale, unit, _ = _scaled(s.metric)
     ylabel = f"{label}, {_joint_text(s.joint)} [{unit}]"
     values = s.point_values() * scale

@@ -1,0 +1,81 @@
+"""Throughput of `hilctl sweep --no-logs`: simulated seconds per wall second, 1 worker against 2.
+
+    python bench/sweep_speed.py [--duration S] [--repeat R] [--workers 1,2] [--observer kf-eso] [--backend local]
+
+A 100-point sweep of the sim profile with the given observer (default the cheaper KF-ESO): 10 values
+of observer.kalman.omega0 × 10 seeds, each point `--duration` simulated seconds at 1 kHz. Each
+measurement is a fresh sweep folder, timed around run_sweep (worker start-up included, interpreter
+start and planning not); the per-point wall times from timing.csv give the cost of one cycle.
+Also measures one run of the same point in this process, without workers, as the floor per cycle.
+Prints medians; the machine is shared and noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from hilctl.experiment import Experiment
+from hilctl.profile import load_profile
+from hilctl.sweep import MemoryLog, SweepSpec, open_folder, plan, run_sweep
+
+OMEGAS = [40, 60, 80, 100, 120, 140, 160, 200, 250, 300]
+
+
+def spec(observer: str, duration: float) -> SweepSpec:
+    return SweepSpec(profile="sim", sets=[f"observer.kind={observer}"], grid={"observer.kalman.omega0": OMEGAS},
+                     seeds=list(range(10)), duration_s=duration,
+                     labels={"observer.kalman.omega0": "--grid observer.kalman.omega0"})
+
+
+def one_sweep(observer: str, duration: float, workers: int, backend: str) -> tuple[float, float, float]:
+    """(simulated s per wall s, wall s, median µs per cycle inside the workers)."""
+    sweep = plan(spec(observer, duration))
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = open_folder(sweep, Path(tmp) / "sweep", no_logs=True)
+        start = time.perf_counter()
+        outcome = run_sweep(sweep, folder, no_logs=True, backend=backend, workers=workers)
+        wall = time.perf_counter() - start
+        with open(folder.path / "timing.csv", encoding="utf-8") as f:
+            per_cycle = [float(r["wall_s"]) / (float(r["simulated_s"]) * 1000) for r in csv.DictReader(f)]
+    return outcome.simulated_s / wall, wall, statistics.median(per_cycle) * 1e6
+
+
+def in_process(observer: str, duration: float) -> float:
+    """µs per cycle of one point run here, no worker, cycles kept in memory."""
+    lp = load_profile("sim", [f"observer.kind={observer}"], {"duration_s": ("--duration", duration)})
+    exp = Experiment(lp, "e-e-nftsmc")
+    start = time.perf_counter()
+    result = exp.run(log_path=Path("bench.mcap"), log_type=MemoryLog)
+    return (time.perf_counter() - start) / result.outcome.cycles * 1e6
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=2.0, help="simulated s per point (100 points)")
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--workers", default="1,2")
+    parser.add_argument("--observer", default="kf-eso")
+    parser.add_argument("--backend", default="local", choices=("local", "dask"))
+    args = parser.parse_args()
+    floor = statistics.median(in_process(args.observer, args.duration) for _ in range(args.repeat))
+    print(f"one point in this process ({args.observer}, {args.duration:g} s): {floor:.0f} µs per cycle "
+          f"= {1e6 / floor / 1000:.1f} simulated s per wall s on one core")
+    base = None
+    for workers in (int(w) for w in args.workers.split(",")):
+        runs = [one_sweep(args.observer, args.duration, workers, args.backend) for _ in range(args.repeat)]
+        rate = statistics.median(r[0] for r in runs)
+        base = base or rate
+        print(f"{workers} worker(s), {args.backend}: median {rate:6.1f} simulated s per wall s "
+              f"(min {min(r[0] for r in runs):.1f}, max {max(r[0] for r in runs):.1f}; "
+              f"wall {statistics.median(r[1] for r in runs):.1f} s for {100 * args.duration:g} simulated s; "
+              f"{statistics.median(r[2] for r in runs):.0f} µs per cycle in the workers; "
+              f"×{rate / base:.2f} of the first)")
+
+
+if __name__ == "__main__":
+    main()
