@@ -19,6 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from hilctl.experiment import Experiment
 from hilctl.profile import load_profile
 from hilctl.sweep import MemoryLog, SweepSpec, open_folder, plan, run_sweep
@@ -54,6 +56,38 @@ def in_process(observer: str, duration: float) -> float:
     return (time.perf_counter() - start) / result.outcome.cycles * 1e6
 
 
+def dynamics_floor(repeat: int = 20_000) -> tuple[float, float]:
+    """µs per cycle of the Pinocchio calls a KF-ESO cycle makes (RK4: 4 ABA; ground truth: ABA + RNEA;
+    observer: ABA; controller: RNEA; d̂ = M0·â: RNEA + gravity), one point at a time and batched over
+    100 points with Pinocchio's abaInParallel/rneaInParallel on one thread: what no Python can beat."""
+    import pinocchio as pin
+
+    from hilctl.experiment import load_robot
+
+    model = load_robot(load_profile("sim")).nominal
+    data, rng = model.createData(), np.random.default_rng(0)
+    q, v, tau = (rng.standard_normal(model.nv) for _ in range(3))
+    start = time.perf_counter()
+    for _ in range(repeat):
+        for _ in range(6):
+            pin.aba(model, data, q, v, tau)
+        for _ in range(3):
+            pin.rnea(model, data, q, v, tau)
+        pin.computeGeneralizedGravity(model, data, q)
+    single = (time.perf_counter() - start) / repeat * 1e6
+    batch, pool = 100, pin.ModelPool(model, 1)
+    Q, V, T = (np.asfortranarray(rng.standard_normal((model.nv, batch))) for _ in range(3))
+    out = np.zeros((model.nv, batch), order="F")
+    start = time.perf_counter()
+    for _ in range(repeat // batch):
+        for _ in range(6):
+            pin.abaInParallel(1, pool, Q, V, T, out)
+        for _ in range(4):
+            pin.rneaInParallel(1, pool, Q, V, T, out)
+    batched = (time.perf_counter() - start) / (repeat // batch) / batch * 1e6
+    return single, batched
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=2.0, help="simulated s per point (100 points)")
@@ -65,6 +99,10 @@ def main() -> None:
     floor = statistics.median(in_process(args.observer, args.duration) for _ in range(args.repeat))
     print(f"one point in this process ({args.observer}, {args.duration:g} s): {floor:.0f} µs per cycle "
           f"= {1e6 / floor / 1000:.1f} simulated s per wall s on one core")
+    single, batched = dynamics_floor()
+    print(f"the dynamics alone (6 ABA, 3 RNEA, gravity): {single:.1f} µs per cycle one point at a time, "
+          f"{batched:.1f} µs batched over 100 points = at most {1e3 / single:.0f} / {1e3 / batched:.0f} "
+          "simulated s per wall s on one core")
     base = None
     for workers in (int(w) for w in args.workers.split(",")):
         runs = [one_sweep(args.observer, args.duration, workers, args.backend) for _ in range(args.repeat)]

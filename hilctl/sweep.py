@@ -742,7 +742,7 @@ def _run_dask(tasks: list[Task], workers: int | None, address: str | None,
     if address is not None:
         try:
             client = Client(address, timeout=10)
-        except (OSError, TimeoutError) as exc:
+        except (OSError, TimeoutError, ValueError) as exc:
             raise HilctlError(f"--address {address}: cannot reach a Dask scheduler ({exc})") from None
         cluster = None
     else:

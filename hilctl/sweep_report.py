@@ -26,6 +26,7 @@ from hilctl.report import METRICS, OBSERVER_METRICS
 from hilctl.sweep import MANIFEST, TABLE, columns, read_manifest, read_rows
 
 AGGREGATES = ("mean", "max")  # over joints; or a joint's number or name
+MAX_BOXES = 30  # more groups than this and the box plot pools each strategy's
 
 
 @dataclass
@@ -253,6 +254,8 @@ def figures(s: SweepSummary, out_dir: Path) -> list[Path]:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise HilctlError(f"cannot write figures to {out_dir}: {exc.strerror}") from None
+    from matplotlib.patches import Patch
+
     from hilctl.plots import RUN_COLORS
 
     label, scale, unit, _ = _scaled(s.metric)
@@ -286,24 +289,50 @@ def figures(s: SweepSummary, out_dir: Path) -> list[Path]:
             ax.set_xscale("log")
         if not numeric:
             ax.set_xticks(range(len(categories)), categories)
+        _log_if_wide(ax, values)
         ax.set_xlabel(p)
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3, linewidth=0.6)
-        ax.legend(frameon=False, fontsize=9)
+        _legend(fig, ax.get_legend_handles_labels()[0])
         paths.append(_save(fig, out_dir, f"sweep-{s.metric}-vs-{_file_part(p)}.png"))
-    fig = _figure(f"{label} per strategy, over every seed" + (" and parameter value" if s.params else ""))
+    # A box per strategy and parameter set, over its seeds, while that stays readable; else per strategy.
+    per_group = len(s.groups) <= MAX_BOXES
+    fig = _figure(f"{label} over seeds, per strategy" + (" and parameter set" if s.params else "") if per_group
+                  else f"{label} per strategy, over every seed and parameter set")
     ax = fig.subplots()
-    data = [values[np.array([r["controller"] == c for r in s.rows]) & np.isfinite(values)] for c in controllers]
-    box = ax.boxplot(data, showmeans=True, patch_artist=True)
-    ax.set_xticks(range(1, len(controllers) + 1), [f"{c}\n({len(d)} runs)" for c, d in zip(controllers, data,
-                                                                                           strict=True)])
-    for patch, c in zip(box["boxes"], controllers, strict=True):
+    if per_group:
+        data = [g.values * scale for g in s.groups]
+        owners = [g.controller for g in s.groups]
+        names = [", ".join(f"{g.params[p]}" for p in s.params) or g.controller for g in s.groups]
+    else:
+        data = [values[np.array([r["controller"] == c for r in s.rows]) & np.isfinite(values)] for c in controllers]
+        owners, names = controllers, [f"{c}\n({len(d)} runs)" for c, d in zip(controllers, data, strict=True)]
+    # Strategies side by side with a gap between them.
+    positions = np.arange(len(data)) + np.cumsum([i > 0 and owners[i] != owners[i - 1] for i in range(len(data))])
+    box = ax.boxplot([d[np.isfinite(d)] for d in data], positions=positions, showmeans=True, patch_artist=True)
+    ax.set_xticks(positions, names, rotation=30 if per_group and s.params else 0, fontsize=8 if per_group else 10)
+    for patch, c in zip(box["boxes"], owners, strict=True):
         patch.set_facecolor(colors[c])
         patch.set_alpha(0.45)
+    if per_group and s.params:
+        ax.set_xlabel(", ".join(s.params))
+        _legend(fig, [Patch(facecolor=colors[c], alpha=0.45, label=c) for c in controllers])
+    _log_if_wide(ax, values)
     ax.set_ylabel(ylabel)
     ax.grid(True, axis="y", alpha=0.3, linewidth=0.6)
     paths.append(_save(fig, out_dir, f"sweep-{s.metric}-box.png"))
     return paths
+
+
+def _legend(fig, handles: list) -> None:
+    fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 4), frameon=False, fontsize=9)
+
+
+def _log_if_wide(ax, values: np.ndarray) -> None:
+    """Strategies an order of magnitude apart share an axis only on a log scale."""
+    v = values[np.isfinite(values)]
+    if v.size and v.min() > 0 and v.max() / v.min() >= 30:
+        ax.set_yscale("log")
 
 
 def is_sweep(path: Path) -> bool:

@@ -284,8 +284,19 @@ def test_identical_sweeps_give_identical_tables(base, tmp_path):
     assert (tmp_path / "memory" / "results.csv").read_bytes() == expected
     assert (tmp_path / "dask" / "results.csv").read_bytes() == expected
     assert not (tmp_path / "memory" / "logs").exists()
-    workers = {line.rsplit(",", 1)[1] for line in (tmp_path / "dask" / "timing.csv").read_text().splitlines()[1:]}
-    assert len(workers) >= 1
+
+
+def test_the_dask_backend_runs_on_an_existing_scheduler(base, tmp_path):
+    """--address: a scheduler that is already up (here a local one, its worker a thread of this process)."""
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, processes=False, protocol="tcp", dashboard_address=None) as cluster:
+        proc = ok(hilctl("sweep", *BASE, "--no-logs", "--backend", "dask", "--address", cluster.scheduler_address,
+                         "--out", "remote", cwd=tmp_path))
+    assert f"Dask scheduler at {cluster.scheduler_address}" in proc.stdout
+    assert (tmp_path / "remote" / "results.csv").read_bytes() == (base / "results.csv").read_bytes()
+    workers = {line.rsplit(",", 1)[1] for line in (tmp_path / "remote" / "timing.csv").read_text().splitlines()[1:]}
+    assert workers == {f"{os.uname().nodename}:{os.getpid()}"}  # every point ran in this process's worker
 
 
 def test_running_the_same_sweep_again_runs_only_what_is_missing(base, tmp_path):
