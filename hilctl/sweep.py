@@ -573,7 +573,7 @@ def read_manifest(folder: Path) -> dict:
 
 
 def read_rows(path: Path, header: list[str]) -> list[list[str]]:
-    """The complete rows of a results table; a line cut short by a kill, or a table of another layout, is dropped."""
+    """The complete rows of a results table; a line cut short by a kill is dropped."""
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -583,8 +583,11 @@ def read_rows(path: Path, header: list[str]) -> list[list[str]]:
     if not text.endswith("\n"):
         text = text[: text.rfind("\n") + 1]
     rows = list(csv.reader(text.splitlines()))
-    if not rows or rows[0] != header:
+    if not rows:
         return []
+    if rows[0] != header:
+        raise HilctlError(f"{path}: its columns are not this sweep's ({len(rows[0])} columns, expected {len(header)}: "
+                          f"{', '.join(header[:5])}, …); move it away to start the table afresh")
     return [r for r in rows[1:] if len(r) == len(header)]
 
 
@@ -729,6 +732,15 @@ def _run_local(tasks: list[Task], workers: int, record: Callable[[PointResult], 
     pool.shutdown(wait=True)
 
 
+def _ignore_interrupts() -> None:
+    """On a local Dask cluster's workers: Ctrl-C reaches them too (one process group), and the sweep's
+    own process handles it by closing the cluster."""
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:  # not the worker's main thread: it cannot be told, and keeps the default
+        pass
+
+
 def _run_dask(tasks: list[Task], workers: int | None, address: str | None,
               record: Callable[[PointResult], None]) -> None:
     """Dask distributed: the scheduler at `address`, or a local cluster of worker processes."""
@@ -746,9 +758,12 @@ def _run_dask(tasks: list[Task], workers: int | None, address: str | None,
             raise HilctlError(f"--address {address}: cannot reach a Dask scheduler ({exc})") from None
         cluster = None
     else:
-        cluster = LocalCluster(n_workers=min(workers or default_workers(), len(tasks)), threads_per_worker=1,
-                               processes=True, dashboard_address=None, silence_logs=logging.ERROR)
+        n = min(workers or default_workers(), len(tasks))
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.ERROR)
         client = Client(cluster)
+        client.wait_for_workers(n)
+        client.run(_ignore_interrupts)
     try:
         futures = [client.submit(run_point, t, key=f"hilctl-point-{t.point.id}", pure=False) for t in tasks]
         try:
