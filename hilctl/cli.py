@@ -233,6 +233,50 @@ def _report_sweep(folder: Path, metric: str, joint: str, json_out: str | None, p
 
 
 @app.command()
+def compare(
+    logs: list[Path] = typer.Argument(..., help="Two or more run logs (.mcap)."),
+    baseline: str | None = typer.Option(
+        None, "--baseline", "-b", help="The run the others are measured against: one of the LOGS, or its "
+                                       "controller name (default: the first)."),
+    json_out: str | None = typer.Option(None, "--json", metavar="FILE", help=JSON_HELP),
+    plot: Path | None = typer.Option(None, "--plot", metavar="DIR", help=PLOT_HELP),
+    transient: float | None = typer.Option(None, "--transient", min=0.0, help=TRANSIENT_HELP),
+    band: float = typer.Option(1e-3, "--band", min=0.0, help=BAND_HELP),
+) -> None:
+    """Runs side by side, per joint, with the % improvement of each over a baseline (the paper's Table 2)."""
+    if len(logs) < 2:
+        raise HilctlError("compare needs at least two logs")
+    loaded = [_load_report(path, transient, band) for path in logs]
+    _show_comparison([d for d, _ in loaded], [r for _, r in loaded], baseline, json_out, plot)
+
+
+def _show_comparison(datas, reports, baseline: str | None, json_out: str | None, plot: Path | None) -> None:
+    from hilctl.render import comparison_view
+    from hilctl.report import compare as compare_runs
+    from hilctl.report import unique_labels
+
+    labels = unique_labels(reports)
+    index = 0
+    if baseline is not None:
+        matches = [i for i, r in enumerate(reports)
+                   if baseline in (labels[i], r.label) or Path(baseline).resolve() == Path(r.path).resolve()]
+        if len(matches) != 1:
+            raise HilctlError(f"--baseline {baseline}: matches {len(matches)} of the runs; give one of "
+                              f"{', '.join(labels)} or its log path")
+        index = matches[0]
+    comp = compare_runs(reports, index)
+    if json_out != "-":
+        console.print(comparison_view(comp))
+    if json_out is not None:
+        _write_json(json_out, comp.to_json())
+    if plot is not None:
+        from hilctl.plots import compare_figures
+
+        runs = list(zip(comp.labels, datas, strict=True))
+        _print_figures(compare_figures(runs, plot, reports[0].error_reference, reports[0].transient_s))
+
+
+@app.command()
 def sweep(
     sweep_file: Path | None = typer.Argument(None, help="A sweep file (YAML): profile, controllers, seeds, set, "
                                                         "grid, random. Options below add to it or replace it."),
@@ -312,50 +356,6 @@ def sweep(
                   f"simulated s in {outcome.wall_s:.1f} s wall; table: [bold]{folder.path / 'results.csv'}[/bold]",
                   highlight=False)
     console.print(summary_view(summarise(folder.path)))
-
-
-@app.command()
-def compare(
-    logs: list[Path] = typer.Argument(..., help="Two or more run logs (.mcap)."),
-    baseline: str | None = typer.Option(
-        None, "--baseline", "-b", help="The run the others are measured against: one of the LOGS, or its "
-                                       "controller name (default: the first)."),
-    json_out: str | None = typer.Option(None, "--json", metavar="FILE", help=JSON_HELP),
-    plot: Path | None = typer.Option(None, "--plot", metavar="DIR", help=PLOT_HELP),
-    transient: float | None = typer.Option(None, "--transient", min=0.0, help=TRANSIENT_HELP),
-    band: float = typer.Option(1e-3, "--band", min=0.0, help=BAND_HELP),
-) -> None:
-    """Runs side by side, per joint, with the % improvement of each over a baseline (the paper's Table 2)."""
-    if len(logs) < 2:
-        raise HilctlError("compare needs at least two logs")
-    loaded = [_load_report(path, transient, band) for path in logs]
-    _show_comparison([d for d, _ in loaded], [r for _, r in loaded], baseline, json_out, plot)
-
-
-def _show_comparison(datas, reports, baseline: str | None, json_out: str | None, plot: Path | None) -> None:
-    from hilctl.render import comparison_view
-    from hilctl.report import compare as compare_runs
-    from hilctl.report import unique_labels
-
-    labels = unique_labels(reports)
-    index = 0
-    if baseline is not None:
-        matches = [i for i, r in enumerate(reports)
-                   if baseline in (labels[i], r.label) or Path(baseline).resolve() == Path(r.path).resolve()]
-        if len(matches) != 1:
-            raise HilctlError(f"--baseline {baseline}: matches {len(matches)} of the runs; give one of "
-                              f"{', '.join(labels)} or its log path")
-        index = matches[0]
-    comp = compare_runs(reports, index)
-    if json_out != "-":
-        console.print(comparison_view(comp))
-    if json_out is not None:
-        _write_json(json_out, comp.to_json())
-    if plot is not None:
-        from hilctl.plots import compare_figures
-
-        runs = list(zip(comp.labels, datas, strict=True))
-        _print_figures(compare_figures(runs, plot, reports[0].error_reference, reports[0].transient_s))
 
 
 @app.command()
