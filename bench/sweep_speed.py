@@ -5,7 +5,8 @@
 A 100-point sweep of the sim profile with the given observer (default the cheaper KF-ESO): 10 values
 of observer.kalman.omega0 × 10 seeds, each point `--duration` simulated seconds at 1 kHz. Each
 measurement is a fresh sweep folder, timed around run_sweep (worker start-up included, interpreter
-start and planning not); the per-point wall times from timing.csv give the cost of one cycle.
+start and planning not); timing.csv gives each point's wall and CPU time, so the cost of one cycle,
+and how much of the machine the workers had (CPU below wall: other processes took the cores).
 Also measures one run of the same point in this process, without workers, as the floor per cycle.
 Prints medians; the machine is shared and noisy.
 """
@@ -34,8 +35,8 @@ def spec(observer: str, duration: float) -> SweepSpec:
                      labels={"observer.kalman.omega0": "--grid observer.kalman.omega0"})
 
 
-def one_sweep(observer: str, duration: float, workers: int, backend: str) -> tuple[float, float, float]:
-    """(simulated s per wall s, wall s, median µs per cycle inside the workers)."""
+def one_sweep(observer: str, duration: float, workers: int, backend: str) -> tuple[float, float, float, float]:
+    """(simulated s per wall s, wall s, median µs of wall and of CPU time per cycle inside the workers)."""
     sweep = plan(spec(observer, duration))
     with tempfile.TemporaryDirectory() as tmp:
         folder = open_folder(sweep, Path(tmp) / "sweep", no_logs=True)
@@ -43,8 +44,11 @@ def one_sweep(observer: str, duration: float, workers: int, backend: str) -> tup
         outcome = run_sweep(sweep, folder, no_logs=True, backend=backend, workers=workers)
         wall = time.perf_counter() - start
         with open(folder.path / "timing.csv", encoding="utf-8") as f:
-            per_cycle = [float(r["wall_s"]) / (float(r["simulated_s"]) * 1000) for r in csv.DictReader(f)]
-    return outcome.simulated_s / wall, wall, statistics.median(per_cycle) * 1e6
+            rows = list(csv.DictReader(f))
+    cycles = [float(r["simulated_s"]) * 1000 for r in rows]
+    wall_cycle = statistics.median(float(r["wall_s"]) / c for r, c in zip(rows, cycles, strict=True)) * 1e6
+    cpu_cycle = statistics.median(float(r["cpu_s"]) / c for r, c in zip(rows, cycles, strict=True)) * 1e6
+    return outcome.simulated_s / wall, wall, wall_cycle, cpu_cycle
 
 
 def in_process(observer: str, duration: float) -> float:
@@ -111,7 +115,8 @@ def main() -> None:
         print(f"{workers} worker(s), {args.backend}: median {rate:6.1f} simulated s per wall s "
               f"(min {min(r[0] for r in runs):.1f}, max {max(r[0] for r in runs):.1f}; "
               f"wall {statistics.median(r[1] for r in runs):.1f} s for {100 * args.duration:g} simulated s; "
-              f"{statistics.median(r[2] for r in runs):.0f} µs per cycle in the workers; "
+              f"{statistics.median(r[2] for r in runs):.0f} µs wall and {statistics.median(r[3] for r in runs):.0f} µs "
+              "CPU per cycle in the workers; "
               f"×{rate / base:.2f} of the first)")
 
 

@@ -6,7 +6,7 @@ already finished in the sweep's folder and skips them. The folder:
 
     sweep.yaml        what was swept (the manifest); a folder holds one sweep
     results.csv       one row per finished point, written as each finishes, sorted once all are done
-    timing.csv        wall time and worker of each point (kept out of results.csv, which is reproducible)
+    timing.csv        wall and CPU time and worker of each point (kept out of results.csv, which is reproducible)
     points/ID.yaml    each point's resolved profile, a profile itself: `hilctl run -p points/ID.yaml`
     logs/ID.mcap      each point's log, unless the sweep ran with no logs
 
@@ -26,6 +26,7 @@ import multiprocessing
 import os
 import signal
 import socket
+import threading
 import time
 import typing
 from collections.abc import Callable, Iterable
@@ -403,6 +404,7 @@ class PointResult:
     simulated_s: float
     metrics: dict[str, list[float]]  # METRICS and OBSERVER_METRICS, one value per joint
     wall_s: float
+    cpu_s: float  # the worker's CPU time for the point: against wall_s, how much the machine was shared
     worker: str
 
     def row(self, point: Point, n_joints: int) -> list[str]:
@@ -489,6 +491,15 @@ _worker = {"stopping": False, "running": False}
 def _worker_init() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _worker_stop)
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), name="sweep-parent", daemon=True).start()
+
+
+def _exit_with_parent(parent: int) -> None:
+    """A sweep killed outright (SIGKILL) cannot stop its workers, and nothing would read their results:
+    they end themselves once it is gone, instead of waiting forever for work."""
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(1)
 
 
 def _worker_stop(signum, frame) -> None:
@@ -505,8 +516,8 @@ def run_point(task: Task) -> PointResult:
 
     point, where = task.point, f"{socket.gethostname()}:{os.getpid()}"
     if _worker["stopping"]:
-        return PointResult(point.id, "", "interrupted", True, True, 0, 0.0, {}, 0.0, where)
-    started = time.perf_counter()
+        return PointResult(point.id, "", "interrupted", True, True, 0, 0.0, {}, 0.0, 0.0, where)
+    started, cpu = time.perf_counter(), time.process_time()
     lp = LoadedProfile(profile=Profile.model_validate(point.profile), source=Path(point.source),
                        overridden=point.labels)
     exp = Experiment(lp, point.controller)
@@ -525,7 +536,8 @@ def run_point(task: Task) -> PointResult:
         metrics = {m: v.tolist() for m, v in report.metrics.items()}
         metrics |= {m: v.tolist() for m, v in (report.observer or {}).items()}
     return PointResult(point.id, exp.observer_kind, "completed" if not out.fault else out.reason, out.fault,
-                       out.interrupted, out.cycles, result.simulated_s, metrics, time.perf_counter() - started, where)
+                       out.interrupted, out.cycles, result.simulated_s, metrics, time.perf_counter() - started,
+                       time.process_time() - cpu, where)
 
 
 # --- the folder -----------------------------------------------------------------------------------
@@ -670,7 +682,7 @@ def run_sweep(sweep: Sweep, folder: Folder, no_logs: bool = False, backend: str 
             open(folder.path / TIMING, "a", encoding="utf-8", newline="") as timing:
         table_csv, timing_csv = csv.writer(table, lineterminator="\n"), csv.writer(timing, lineterminator="\n")
         if timing.tell() == 0:
-            timing_csv.writerow(["point", "wall_s", "simulated_s", "worker"])
+            timing_csv.writerow(["point", "wall_s", "cpu_s", "simulated_s", "worker"])
 
         def record(result: PointResult) -> None:
             if result.interrupted or result.id in rows:
@@ -679,7 +691,8 @@ def run_sweep(sweep: Sweep, folder: Folder, no_logs: bool = False, backend: str 
             row = result.row(point, len(sweep.joints))
             table_csv.writerow(row)
             table.flush()
-            timing_csv.writerow([result.id, f"{result.wall_s:.3f}", repr(result.simulated_s), result.worker])
+            timing_csv.writerow([result.id, f"{result.wall_s:.3f}", f"{result.cpu_s:.3f}", repr(result.simulated_s),
+                                 result.worker])
             timing.flush()
             rows[result.id] = row
             outcome.ran += 1

@@ -345,6 +345,35 @@ def test_an_interrupted_sweep_keeps_its_finished_points_and_resumes(tmp_path):
     assert results.read_bytes() == (tmp_path / "straight" / "results.csv").read_bytes()
 
 
+def test_a_killed_sweep_leaves_no_workers_behind_and_resumes(tmp_path):
+    """SIGKILL to the sweep's own process: its workers end by themselves, the rows written stay, and the
+    same command runs the rest."""
+    args = ["sweep", "-p", "sim", "--seeds", "12", "--duration", "0.4", "--no-logs", "-j", "2", "--out", "sweep"]
+    proc = subprocess.Popen([str(HILCTL), *args], cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    results = tmp_path / "sweep" / "results.csv"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None and not (
+            results.exists() and len(results.read_text(encoding="utf-8").splitlines()) >= 2):
+        time.sleep(0.02)
+    proc.kill()
+    proc.wait(timeout=30)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # the workers are in the sweep's process group until they end
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("the workers of a killed sweep are still running after 60 s")
+    kept = len(table(tmp_path / "sweep"))
+    assert 1 <= kept < 12
+    proc = ok(hilctl(*args, cwd=tmp_path))
+    assert f"12 points, {kept} already finished" in proc.stdout and len(table(tmp_path / "sweep")) == 12
+
+
 # --- the summary ------------------------------------------------------------------------------------
 
 
