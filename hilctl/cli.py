@@ -51,7 +51,7 @@ def run(
 
     On a CAN profile hilctl first checks the bus load, then (on any bus but the in-process virtual
     one) shows a preflight table and asks before enabling torque."""
-    from hilctl.experiment import Experiment
+    from hilctl.experiment import Experiment, writable_log_dir
     from hilctl.profile import load_profile
 
     options = {
@@ -64,6 +64,7 @@ def run(
         raise HilctlError(f"{lp.source}: --emulate, --interface and --channel need a CAN profile "
                           "(plant.kind: can), e.g. --profile canbus")
     experiments = [Experiment(lp, name, emulate, interface, channel) for name in lp.profile.controllers]
+    writable_log_dir(lp)  # after every other check, so bad input leaves no folder; before the bus opens
     from hilctl.jit import cache_is_cold
 
     if cache_is_cold():

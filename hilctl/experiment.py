@@ -238,7 +238,7 @@ class Experiment:
             inertia_times=obs.NominalDynamics(robot.nominal).inertia_times,
             n_cycles=self.n_cycles,
         )
-        self.log_dir = writable_log_dir(lp)  # last: every other check first, so bad input leaves no folder
+        self.log_dir = Path(p.log.dir)
 
     def connect(self) -> CanSession:
         """Open the bus (and start the emulated arm); nothing is enabled yet."""

@@ -56,6 +56,11 @@ class SimPlant:
         self._truth = np.zeros((3, n))
         self._y = np.zeros(n)
         self._noise, self._noise_at = np.zeros((0, n)), 0
+        # Compile (or load) the integrator's kernels now, on a scratch copy: not in the first period of
+        # an emulated arm that must answer a preflight, nor inside a run's first cycle.
+        scratch = self._work.copy()
+        rk4_stage(0, scratch[6], 0.0, scratch, self._terms, self._constants)
+        rk4_finish(scratch[6], scratch, self._constants)
 
     def friction(self, v: np.ndarray) -> np.ndarray:
         # tanh instead of sign keeps the ODE smooth enough for a fixed-step integrator.
