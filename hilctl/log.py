@@ -46,7 +46,10 @@ EVENT_KINDS = ("start", "stop", "fault", "info")
 # fmt: off
 CHUNK_SIZE = 256 * 1024  # small chunks bound what a killed run loses: the chunk being filled
 MAX_QUEUED = 60_000  # ~1 min at 1 kHz of backlog (~60 MB); past this a real-time run drops and counts
-POLL_S = 0.002  # writer thread's idle poll; adds at most this to close()
+# The writer thread's idle poll, which adds at most this to close(). A stepped simulation polls
+# seldom, for big blocks (fewer hand-overs of the interpreter); a real-time run often, so that the
+# writer's bursts stay short beside a loop with a deadline.
+POLL_S, POLL_LOSSLESS_S = 0.002, 0.02
 BLOCK = 1024  # most cycles encoded in one block
 _MAGIC = b"\x89MCAP0\r\n"
 
@@ -104,6 +107,7 @@ class RunLog:
         # lossless: wait for the writer instead of dropping when it falls far behind. Right for a
         # stepped simulation, which has no deadline and can outrun the disk; wrong on hardware.
         self.lossless = lossless
+        self._poll_s = POLL_LOSSLESS_S if lossless else POLL_S
         self.path, self.n_joints = Path(path), int(n_joints)
         self.fields: tuple[str, ...] = CYCLE_FIELDS + (TRUTH_FIELDS if with_truth else ())
         self._shape = (len(self.fields), self.n_joints)
@@ -147,7 +151,7 @@ class RunLog:
     def write_cycle(self, k: int, t: float, values: np.ndarray) -> None:
         if self._queue.qsize() >= MAX_QUEUED and self.lossless:
             while self._queue.qsize() >= MAX_QUEUED // 2 and self.failed is None:
-                time.sleep(POLL_S)
+                time.sleep(self._poll_s)
         if self.failed is not None or self._closed or self._queue.qsize() >= MAX_QUEUED:
             self.dropped += 1
             return
@@ -181,7 +185,7 @@ class RunLog:
             try:
                 return self._queue.get_nowait()
             except queue.Empty:
-                time.sleep(POLL_S)
+                time.sleep(self._poll_s)
 
     def _ns(self, t: float) -> int:
         # A NaN/inf time must not kill the log; such a message gets the start time.
