@@ -34,6 +34,8 @@ from mcap.records import (
 MAGIC = b"\x89MCAP0\r\n"
 _MESSAGE_HEAD = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
 _INDEX_ENTRY = np.dtype([("time", "<u8"), ("offset", "<u8")])
+_INDEX_RECORD = struct.Struct("<QQ")
+_MESSAGE_RECORD = struct.Struct("<BQHIQQ")
 
 
 def _message_dtype(size: int) -> np.dtype:
@@ -110,36 +112,37 @@ class BlockWriter:
         return builder.end()
 
     def add_message(self, channel: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
-        head = struct.pack("<BQHIQQ", Opcode.MESSAGE, _MESSAGE_HEAD + len(data), channel, sequence, log_time,
-                           publish_time)
-        self._add(channel, np.array([log_time], np.uint64), [head, data], np.array([0], np.uint64))
+        self._index.setdefault(channel, []).append(_INDEX_RECORD.pack(log_time, len(self._chunk)))
+        self._chunk += _MESSAGE_RECORD.pack(Opcode.MESSAGE, _MESSAGE_HEAD + len(data), channel, sequence, log_time,
+                                            publish_time)
+        self._chunk += data
+        self._added(channel, 1, log_time, log_time)
 
     def add_block(self, channel: int, log_times: np.ndarray, payloads: np.ndarray, sequences: np.ndarray) -> None:
         """Messages of one channel, payloads (B, size) uint8; publish time = log time."""
         count, size = payloads.shape
+        if not count:
+            return
         records = np.empty(count, _message_dtype(size))
         records["op"], records["length"], records["channel"] = Opcode.MESSAGE, _MESSAGE_HEAD + size, channel
         records["sequence"], records["log_time"] = sequences, log_times
         records["publish_time"], records["data"] = log_times, payloads
-        offsets = np.arange(count, dtype=np.uint64) * np.uint64(records.itemsize)
-        self._add(channel, np.asarray(log_times, np.uint64), [records.tobytes()], offsets)
-
-    def _add(self, channel: int, times: np.ndarray, parts: list[bytes], offsets: np.ndarray) -> None:
-        if not len(times):
-            return
-        entries = np.empty(len(times), _INDEX_ENTRY)
-        entries["time"], entries["offset"] = times, offsets + np.uint64(len(self._chunk))
+        entries = np.empty(count, _INDEX_ENTRY)
+        entries["time"] = log_times
+        start = np.uint64(len(self._chunk))
+        entries["offset"] = start + np.arange(count, dtype=np.uint64) * np.uint64(records.itemsize)
         self._index.setdefault(channel, []).append(entries.tobytes())
-        for part in parts:
-            self._chunk += part
-        low, high = int(times.min()), int(times.max())
+        self._chunk += records.tobytes()
+        self._added(channel, count, int(log_times.min()), int(log_times.max()))
+
+    def _added(self, channel: int, count: int, low: int, high: int) -> None:
         self._chunk_start = low if self._chunk_start is None else min(self._chunk_start, low)
         self._chunk_end = high if self._chunk_end is None else max(self._chunk_end, high)
         stats = self._stats
         stats.message_start_time = low if not stats.message_count else min(stats.message_start_time, low)
         stats.message_end_time = max(stats.message_end_time, high)
-        stats.message_count += len(times)
-        stats.channel_message_counts[channel] = stats.channel_message_counts.get(channel, 0) + len(times)
+        stats.message_count += count
+        stats.channel_message_counts[channel] = stats.channel_message_counts.get(channel, 0) + count
         if len(self._chunk) >= self.chunk_size:
             self._close_chunk()
 
