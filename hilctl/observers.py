@@ -142,7 +142,8 @@ def _fal(x, alpha, delta):
 class EkfEso(Observer):
     """Extended Kalman filter over x = [q, q̇, a] (3n states, coupled through the nominal dynamics'
     Jacobian), a modelled as a random walk driven by white jerk noise; Joseph-form covariance update.
-    The arithmetic is `ekf_step`, compiled; `tests/test_math.py` checks it against a textbook filter."""
+    The arithmetic is `ekf_step`, compiled; the tests check it against a textbook linear Kalman
+    filter and against the plain NumPy form on the arm."""
 
     name = "ekf-eso"
 
@@ -185,8 +186,7 @@ def ekf_step(x, P, acc, j_q, j_v, y, Q, r, dt, Ft, FP, Pm, Kt, L):
         qdd = acc[i] + x[2 * n + i]
         x[i] += dt * x[n + i] + h * qdd
         x[n + i] += dt * qdd
-    # Ft = Fᵀ: the products below then run along rows only, with no reductions, which the compiler
-    # vectorises without reordering any sum.
+    # Ft = Fᵀ: the products below then run along contiguous rows, as updates rather than reductions.
     for i in range(n):
         for j in range(n):
             d = 1.0 if i == j else 0.0
