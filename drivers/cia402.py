@@ -1080,6 +1080,14 @@ class Cia402Device(Device):
                 self._boot(d)
                 self._poll_fault(d)
 
+    def request_filters(self) -> list[dict]:
+        """NMT, SYNC, and per drive the four RPDOs and SDO requests of the predefined connection set
+        (a master that moves an RPDO to another COB-ID is not served through these filters)."""
+        ids = [NMT_ID, SYNC_ID]
+        for nid in self.config.node_ids:
+            ids += [RPDO1_BASE + 0x100 * k + nid for k in range(4)] + [SDO_RX_BASE + nid]
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
+
     def detach(self) -> None:
         with self._lock:
             network, arm = self._network, self._arm

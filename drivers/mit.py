@@ -574,6 +574,12 @@ class MitDevice(Device):
             arm.set_torque(j, d * tau_m)
         return [reply]
 
+    def request_filters(self) -> list[dict]:
+        ids = list(self.config.command_ids)
+        if self.config.variant == "damiao":
+            ids.append(DAMIAO_REGISTER_ID)  # refresh requests (the preflight's probe)
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
+
     def _reply(self, j: int, arm: EmulatedArm, q: float, v: float, tau: float) -> can.Message:
         c = self.config
         d, cid = c.direction[j], c.command_ids[j]

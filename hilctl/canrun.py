@@ -88,7 +88,7 @@ class ServedArm:
             raise ProfileError(f"{lp.source}: {exc}") from None
         self.arm = EmulatedArm(sim_plant_factory(1.0 / p.emulator.physics_rate_hz), p.emulator.watchdog_s,
                                injected_faults(lp))
-        self.bus = open_bus(interface, channel, p.bus.bitrate)
+        self.bus = open_bus(interface, channel, p.bus.bitrate, device.request_filters())
         try:
             self.server = EmulatorServer(self.bus, device, self.arm, host_view)
         except BaseException:

@@ -144,6 +144,11 @@ class Device(abc.ABC):
     def handle(self, msg: can.Message, arm: EmulatedArm) -> list[can.Message]:
         """Apply one received frame to the emulated arm and return the replies the hardware would send."""
 
+    def request_filters(self) -> list[dict] | None:
+        """python-can filters that pass every frame this device answers (None: every frame). The
+        emulator's bus is opened with them, so on SocketCAN the kernel drops the rest."""
+        return None
+
 
 class EmulatedArm(Protocol):
     """What a Device sees of the simulated arm behind it (see hilctl.emulator)."""
