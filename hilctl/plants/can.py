@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import queue
+import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -25,6 +26,11 @@ FrameSink = Callable[[float, str, can.Message], None]  # (t, "tx"/"rx", frame)
 # ENOBUFS (a full qdisc) comes back at once whatever the send timeout: retry a few times, briefly.
 SEND_RETRIES = 5
 SEND_BACKOFF_S = 50e-6
+
+# SocketCAN drops what does not fit a socket's receive buffer (vcan has no flow control at all): the
+# default ~200 kB holds a few hundred frames, too few for a reader that falls behind during a burst.
+RECEIVE_BUFFER_BYTES = 4 << 20
+_SO_RCVBUFFORCE = 33  # Linux; past net.core.rmem_max, needs CAP_NET_ADMIN (else SO_RCVBUF, capped)
 
 
 class BusError(HilctlError):
@@ -53,7 +59,7 @@ def open_bus(interface: str, channel: str, bitrate: int, filters: list[dict] | N
     if interface not in ("socketcan", "virtual"):  # socketcan's bitrate is set with `ip link`
         kwargs["bitrate"] = bitrate
     try:
-        return can.Bus(**kwargs)
+        bus = can.Bus(**kwargs)
     except (OSError, can.CanError, ValueError, ImportError) as exc:
         hint = ""
         if isinstance(exc, OSError) and exc.errno == errno.EAFNOSUPPORT:
@@ -61,6 +67,19 @@ def open_bus(interface: str, channel: str, bitrate: int, filters: list[dict] | N
         elif isinstance(exc, OSError) and exc.errno == errno.ENODEV:
             hint = f" (no interface {channel}: see the README's bring-up section)"
         raise BusError(f"cannot open CAN bus {interface}:{channel}: {exc}{hint}") from None
+    sock = getattr(bus, "socket", None)
+    if isinstance(sock, socket.socket):
+        _enlarge_receive_buffer(sock)
+    return bus
+
+
+def _enlarge_receive_buffer(sock: socket.socket) -> None:
+    for option in (_SO_RCVBUFFORCE, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, RECEIVE_BUFFER_BYTES)
+            return
+        except OSError:
+            continue
 
 
 class CanTransport:
