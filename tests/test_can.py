@@ -1,5 +1,5 @@
 """The CAN path end to end: driver, transport, real-time loop and safety against the emulated arm on
-python-can's in-process virtual bus; the SocketCAN (vcan0) tests run only where the kernel has CAN."""
+python-can's in-process virtual bus. Over a real SocketCAN bus (vcan0, separate processes): test_vcan.py."""
 
 from __future__ import annotations
 
@@ -147,37 +147,11 @@ def test_ctrl_c_mid_run_disables_the_motors_and_closes_the_log(tmp_path):
 def test_a_real_bus_needs_a_can_capable_kernel_or_says_why(tmp_path):
     """Off the virtual bus (here socketcan on a kernel without AF_CAN) the error is one clear line."""
     if can_interfaces_available():
-        pytest.skip("this kernel has CAN: covered by the vcan tests")
+        pytest.skip("this kernel has CAN: the socketcan path is covered by tests/test_vcan.py")
     proc = subprocess.run([str(HILCTL), "run", "-p", "canbus", "--yes", "--interface", "socketcan", "--channel",
                            "vcan0", "--set", f"log.dir={tmp_path}"], capture_output=True, text=True)
     assert proc.returncode == 2 and "no CAN support" in proc.stderr and "Traceback" not in proc.stderr
     assert not list(tmp_path.glob("*.mcap"))
-
-
-def _vcan0_missing() -> str | None:
-    if not can_interfaces_available():
-        return "no AF_CAN on this kernel (CONFIG_CAN unset): no vcan0 to test against"
-    if not Path("/sys/class/net/vcan0").exists():
-        return "no vcan0 (ip link add dev vcan0 type vcan && ip link set up vcan0)"
-    return None
-
-
-@pytest.mark.skipif(_vcan0_missing() is not None, reason=str(_vcan0_missing()))
-def test_emulator_and_run_in_two_processes_over_vcan0(tmp_path):
-    """`hilctl emulate` in one process, `hilctl run` in another, connected only through vcan0."""
-    emulator = subprocess.Popen([str(HILCTL), "emulate", "-p", "canbus", "--interface", "socketcan",
-                                 "--channel", "vcan0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        time.sleep(1.0)
-        proc = subprocess.run([str(HILCTL), "run", "-p", "canbus", "--interface", "socketcan", "--channel", "vcan0",
-                               "--yes", "--duration", "2", "--set", f"log.dir={tmp_path}"],
-                              capture_output=True, text=True, timeout=60)
-        assert proc.returncode == 0, proc.stderr
-    finally:
-        emulator.send_signal(signal.SIGINT)
-        emulator.communicate(timeout=10)
-    (path,) = tmp_path.glob("*.mcap")
-    assert read_log(path).complete
 
 
 def test_a_listener_that_raises_never_kills_reception():
