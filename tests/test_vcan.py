@@ -9,7 +9,8 @@ there unnoticed).
 Nothing here judges real-time performance. Inside the VM (software emulation), Python runs about 14×
 slower than on the host, so every run uses a loop the emulated machine sustains: 10 Hz instead of the
 profile's 400 Hz, the replies awaited for 80 % of the period, and a sliding surface and reaching gain
-for that rate (p3 = 0.3 s, k = 2; the profile's are tuned for 400 Hz and let a 10 Hz loop oscillate).
+for that rate (p3 = 0.3 s, k = 2; with the profiles' 400 Hz gains, p3 = 0.1 s and k = 5, a 10 Hz CiA
+402 run faults and an MIT run errs by up to 0.1 rad).
 The emulated arm integrates at 100 Hz (it could not keep 1 kHz there), its motors' CAN timeout is 0.5 s
 (more than a 100 ms period), and it starts hanging down, in its stable equilibrium: a cold first cycle
 in the VM comes a few hundred ms late, and an arm held out against gravity would sag past the
@@ -98,8 +99,8 @@ def _env() -> dict:
 class Emulator:
     """`hilctl emulate` in a process of its own, ready once it says it is serving."""
 
-    def __init__(self, profile: str, *overrides: str):
-        sets = [a for o in (*SLOW_ARM, *overrides) for a in ("--set", o)]
+    def __init__(self, profile: str):
+        sets = [a for o in SLOW_ARM for a in ("--set", o)]
         self.proc = subprocess.Popen([str(HILCTL), "emulate", "-p", profile, "--interface", "socketcan",
                                       "--channel", VCAN, *sets], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True, env=_env())
@@ -125,9 +126,9 @@ class Emulator:
         return int(found[1]), int(found[2])
 
     def kill(self) -> None:
-        if self.proc.poll() is None:
+        if self.proc.returncode is None:
             self.proc.kill()
-        self.proc.communicate()
+            self.proc.communicate()
 
     def __enter__(self) -> Emulator:
         return self
@@ -136,8 +137,8 @@ class Emulator:
         self.kill()  # a no-op after stop(); on a failed test, nothing is left serving on vcan0
 
 
-def start_run(profile: str, log_dir: Path, duration: float, *overrides: str) -> subprocess.Popen:
-    sets = [a for o in (*SLOW_LOOP, f"log.dir={log_dir}", *overrides) for a in ("--set", o)]
+def start_run(profile: str, log_dir: Path, duration: float) -> subprocess.Popen:
+    sets = [a for o in (*SLOW_LOOP, f"log.dir={log_dir}") for a in ("--set", o)]
     return subprocess.Popen([str(HILCTL), "run", "-p", profile, "--interface", "socketcan", "--channel", VCAN,
                              "--yes", "--duration", str(duration), *sets],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
@@ -224,9 +225,9 @@ def test_emulate_and_run_in_two_processes_over_vcan0(tmp_path, profile):
     """8 s at 10 Hz between two processes, with foreign frames on the bus throughout: the run completes,
     every period is a logged cycle or a counted skip, the arm swings with the ±0.15 rad reference and
     follows it (RMS error after the blend under 40 mrad on joints 1–3 and 100 mrad on the wrists; measured
-    in the VM 9–18 and 27–70 mrad: at 10 Hz the light wrists limit-cycle, 14–19 mrad even on the simulated
-    plant without a bus), the client received nothing but its arm's replies, and the emulator answered
-    everything it received without an error."""
+    in the VM over 6 runs 7–17 and 23–49 mrad: at 10 Hz the light wrists limit-cycle, 14–19 mrad even on
+    the simulated plant without a bus), the client received nothing but its arm's replies, and the
+    emulator answered everything it received without an error."""
     duration = 8.0
     host = make_driver(load_profile(profile), 6)
     with Emulator(profile) as emulator:
@@ -264,9 +265,9 @@ def test_emulate_and_run_in_two_processes_over_vcan0(tmp_path, profile):
 
 @pytest.mark.parametrize("profile", ["canbus", "canbus-cia402"])
 def test_the_emulated_arm_killed_mid_run_is_a_safe_stop(tmp_path, profile):
-    """SIGKILL the emulator once 20 cycles of replies have passed (bring-up included): the client stops on the silence after max_stale_cycles
-    (3), logs the fault and the stop, and sends every motor its disable (MIT: FD; CiA 402: controlword
-    0x06 and NMT pre-operational), though nothing answers any more."""
+    """SIGKILL the emulator once 20 cycles' worth of replies have passed (bring-up included): the client
+    stops on the silence after max_stale_cycles (3), logs the fault and the stop, and sends every motor
+    its disable (MIT: FD; CiA 402: controlword 0x06 and NMT pre-operational), though nothing answers."""
     with Emulator(profile) as emulator:
         run = start_run(profile, tmp_path, 60.0)
         wait_for_log(tmp_path, run)
@@ -330,8 +331,9 @@ class ShapedQueue:
 
 def test_a_cycle_that_overflows_the_transmit_queue_is_retried_not_fatal(tmp_path):
     """Six MIT commands a cycle into a transmit queue of three at 200 kbit/s (a frame leaves every
-    0.64 ms): sends fail with ENOBUFS every cycle, the bounded back-off (up to 1.55 ms) waits for the
-    queue, and the run completes with every command sent and the retries counted."""
+    0.64 ms): a send fails with ENOBUFS whenever the commands come faster than the queue drains (in the
+    VM, in about half the cycles), the bounded back-off (up to 1.55 ms) waits for room, and the run
+    completes with every command sent and each refused frame retried."""
     needs_net_admin()
     with Emulator("canbus") as emulator, ShapedQueue(ids=[1, 2, 3, 4, 5, 6], txqueuelen=3) as queue:
         run = start_run("canbus", tmp_path, 4.0)
@@ -409,8 +411,8 @@ def test_both_sides_install_their_filters_in_the_kernel(profile):
 
 def test_a_reader_that_falls_behind_loses_none_of_a_burst():
     """3000 frames arrive while nobody reads (vcan has no flow control: what does not fit the socket's
-    receive buffer is dropped; the default ~200 kB holds a few hundred): hilctl's bus keeps all of them,
-    in order."""
+    receive buffer is dropped; with the default 208 kB, 278 of them came through): hilctl's bus keeps all
+    of them, in order."""
     need(None if os.geteuid() == 0 or _rmem_max() >= RECEIVE_BUFFER_BYTES else
          "needs root (SO_RCVBUFFORCE) or net.core.rmem_max >= 4 MiB to enlarge the receive buffer")
     receiver = open_bus("socketcan", VCAN, 1_000_000, [{"can_id": 0x123, "can_mask": 0x7FF, "extended": False}])
