@@ -22,7 +22,10 @@ PACKAGE = Path(__file__).parent
 
 
 def kernel(fn):
-    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    try:
+        return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    except RuntimeError:  # no writable place for a cache (a read-only install, no HOME): compile every run
+        return numba.njit(nogil=True, error_model="numpy")(fn)
 
 
 def cache_is_cold() -> bool:
