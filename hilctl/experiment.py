@@ -24,7 +24,7 @@ from hilctl.clock import RealTimeClock, SimClock, tune_for_realtime, untune
 from hilctl.disturbance import Disturbance
 from hilctl.errors import HilctlError, LogError, ProfileError, RunLogFailed
 from hilctl.log import FRAMES_TOPIC, TIMING_TOPIC, RunLog
-from hilctl.loop import LoopOutcome, LoopParts, run_loop, signals_held
+from hilctl.loop import LoopOutcome, LoopParts, compile_kernels, run_loop, signals_held
 from hilctl.model import Robot, build_robot, load_urdf, urdf_path
 from hilctl.plants.sim import SimPlant
 from hilctl.profile import LoadedProfile, Profile
@@ -238,6 +238,9 @@ class Experiment:
             inertia_times=obs.NominalDynamics(robot.nominal).inertia_times,
             n_cycles=self.n_cycles,
         )
+        parts = self.parts
+        compile_kernels(parts["observer"], trajectory, parts["controller"], parts["supervisor"], parts["shaper"],
+                        robot.n)
         self.log_dir = Path(p.log.dir)
 
     def connect(self) -> CanSession:

@@ -64,7 +64,6 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
     perf = time.perf_counter
     timing = Timing(parts.n_cycles) if realtime else None
     overruns = 0
-    compile_kernels(parts, n)
     try:  # from here on torque may be enabled: every way out goes through plant.stop()
         y = plant.start()
         obs.reset(y)
@@ -133,20 +132,20 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
                        timing=None if timing is None else timing.summary(getattr(clock, "missed", 0)))
 
 
-def compile_kernels(parts: LoopParts, n: int) -> None:
-    """One dry pass through the compute on a zero state, before any motor is enabled: the first call of a
-    compiled kernel compiles it (seconds, after an install) or loads it from the cache (≈ 0.3 s in all),
-    which must not happen in the first cycle of an arm holding itself up. The loop resets what this
-    touches (the observer's estimate and covariance, the shaper's last torque) once it has measured."""
+def compile_kernels(observer, trajectory, controller, supervisor, shaper, n: int) -> None:
+    """One dry pass through a cycle's compute on a zero state. The first call of a compiled kernel
+    compiles it (seconds, after an install) or loads it from the cache (≈ 0.3 s in all), which must
+    happen before the bus is even opened, never in the first cycle of an arm holding itself up. The loop
+    resets what this touches (the observer's estimate and covariance, the shaper's last torque)."""
     zero = np.zeros(n)
-    parts.observer.update(zero, zero)
-    q_d, qd_d, qdd_d = parts.trajectory.sample(0.0)
-    _, e, _ = parts.controller.compute(q_d, qd_d, qdd_d, zero, zero, zero)
+    observer.update(zero, zero)
+    q_d, qd_d, qdd_d = trajectory.sample(0.0)
+    _, e, _ = controller.compute(q_d, qd_d, qdd_d, zero, zero, zero)
     try:
-        parts.supervisor.check(zero, zero, e)
+        supervisor.check(zero, zero, e)
     except SafetyFault:
         pass  # a zero pose may well be outside the limits; only the compilation matters here
-    parts.shaper.shape(zero, zero, zero)
+    shaper.shape(zero, zero, zero)
     RunStats(n, 0.0).add(0.0, zero, zero)
 
 

@@ -277,7 +277,7 @@ def nan_from_cycle(monkeypatch, exp: Experiment, k_bad: int, joint: int) -> None
     def compute(*args):
         tau, e, s = real(*args)
         calls[0] += 1
-        if calls[0] > k_bad + 1:  # + 1: the loop's dry pass through the compute before bring-up
+        if calls[0] > k_bad:
             tau = tau.copy()
             tau[joint] = np.nan
         return tau, e, s
