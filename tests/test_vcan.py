@@ -180,8 +180,11 @@ def wait_for_frames(ids: set[int], count: int, run: subprocess.Popen, timeout: f
 
 
 def frames(path: Path) -> list[dict]:
+    """/can/frames in the order they were sent and received. Not by time: the frames of the bring-up are
+    stamped from the bus's opening, those of the run from the loop's start (CanPlant.start)."""
     with open(path, "rb") as f:
-        return [orjson.loads(m.data) for _, _, m in mcap.reader.make_reader(f).iter_messages(topics=["/can/frames"])]
+        messages = mcap.reader.make_reader(f).iter_messages(topics=["/can/frames"], log_time_order=False)
+        return [orjson.loads(m.data) for _, _, m in messages]
 
 
 def reply_counts(log) -> dict[str, int]:
@@ -282,11 +285,10 @@ def test_the_emulated_arm_killed_mid_run_is_a_safe_stop(tmp_path, profile):
     fault, stop = (next(e for e in log.events if e["kind"] == kind) for kind in ("fault", "stop"))
     assert "no feedback from joint" in fault["reason"] and stop["reason"] == fault["reason"]
     logged = frames(path)
-    last_reply = max(f["t"] for f in logged if f["dir"] == "rx")
+    last_reply = max(i for i, f in enumerate(logged) if f["dir"] == "rx")
     # 3 silent cycles make the fault; the frames' and cycles' clocks start apart, hence some slack.
-    assert log.t[-1] - last_reply <= 8 / RATE_HZ
-    after = [f for f in logged if f["dir"] == "tx" and f["t"] > last_reply]
-    data = {(f["id"], bytes.fromhex(f["data"])) for f in after}
+    assert log.t[-1] - logged[last_reply]["t"] <= 8 / RATE_HZ
+    data = {(f["id"], bytes.fromhex(f["data"])) for f in logged[last_reply:] if f["dir"] == "tx"}
     if profile == "canbus":
         assert {(i, DISABLE) for i in range(1, 7)} <= data
     else:
