@@ -233,7 +233,8 @@ def find_profile(name_or_path: str) -> Path:
     raise ProfileError(f"unknown profile {name_or_path!r}; known: {', '.join(sorted(shipped))}")
 
 
-def _read_yaml(path: Path) -> dict[str, Any]:
+def read_yaml_mapping(path: Path, what: str = "a profile") -> dict[str, Any]:
+    """A YAML file's top-level mapping ({} when empty); one-line errors with the file, line and column."""
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except OSError as exc:
@@ -246,7 +247,7 @@ def _read_yaml(path: Path) -> dict[str, Any]:
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise ProfileError(f"{path}: a profile must be a mapping of keys, got {type(data).__name__}")
+        raise ProfileError(f"{path}: {what} must be a mapping of keys, got {type(data).__name__}")
     return data
 
 
@@ -267,7 +268,7 @@ def _merge(base: dict[str, Any], top: dict[str, Any], section: type[BaseModel]) 
 
 def _read_with_bases(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     """The profile's keys over those of the profile it `extends` (found like --profile, or next to it)."""
-    data = _read_yaml(path)
+    data = read_yaml_mapping(path)
     base = data.pop("extends", None)
     if base is None:
         return data

@@ -45,7 +45,7 @@ from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
 from hilctl.errors import HilctlError, ProfileError
 from hilctl.log import EVENT_KINDS, TIMING_TOPIC, LogData
 from hilctl.model import BUILTIN_MODELS
-from hilctl.profile import LoadedProfile, Profile, Section, load_profile, parse_override
+from hilctl.profile import LoadedProfile, Profile, Section, load_profile, parse_override, read_yaml_mapping
 from hilctl.report import METRICS, OBSERVER_METRICS
 
 MANIFEST, TABLE, TIMING, POINTS, LOGS = "sweep.yaml", "results.csv", "timing.csv", "points", "logs"
@@ -188,16 +188,9 @@ class _SweepFile(BaseModel):
 def read_sweep_file(path: Path) -> SweepSpec:
     """A sweep in YAML: profile, controllers, seeds, duration_s, set (dotted keys), grid (key: [values])
     and random (samples, seed, params: {key: 'uniform:LO:HI'})."""
+    data = read_yaml_mapping(path, "a sweep file")
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ProfileError(f"{path}: cannot read: {exc.strerror}") from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"{path}:{mark.line + 1}" if mark else str(path)
-        raise ProfileError(f"{where}: malformed YAML: {getattr(exc, 'problem', None) or exc}") from None
-    try:
-        f = _SweepFile.model_validate(data or {})
+        f = _SweepFile.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
         key = ".".join(str(p) for p in err["loc"]) or "(top level)"
