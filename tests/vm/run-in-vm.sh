@@ -30,7 +30,8 @@ command -v qemu-system-x86_64 >/dev/null && static_busybox >/dev/null \
 kroot=$VM_CACHE/current-kernel
 initrd=$VM_CACHE/current-initramfs
 [ -e "$kroot/.complete" ] && [ -e "$initrd" ] || unavailable "no VM kernel in $VM_CACHE: run tests/vm/setup.sh"
-kroot=$(cd "$kroot" && pwd -P)
+kroot=$(cd "$kroot" && pwd -P)  # resolved once: a set-up running meanwhile may switch the links
+initrd=$(readlink -f "$initrd")
 kernel_version=$(basename "$kroot")
 
 mkdir -p "$VM_CACHE/jobs"

@@ -47,6 +47,10 @@ if [ "${#missing[@]}" -gt 0 ]; then
 fi
 
 mkdir -p "$VM_CACHE/kernel"
+# One set-up at a time per cache (CI runs may overlap on one machine); VMs already running are never
+# disturbed: a kernel or initramfs, once complete, is not changed or removed.
+exec 9>"$VM_CACHE/setup.lock"
+flock 9
 
 # The kernel package: the one linux-image-amd64 points to now, else the newest one already cached.
 unpack_kernel() {  # DEB -> prints the kernel version, after unpacking the package into the cache
@@ -126,11 +130,12 @@ if [ ! -f "$initrd" ]; then
     echo "$name" >> "$build/modules/order"
   done < "$build/modules/paths"
   rm "$build/modules/paths"
-  rm -f "$VM_CACHE"/initramfs-*.cpio.gz
   (cd "$build" && find . | cpio -o -H newc --quiet | gzip -1) > "$initrd.part"
   mv "$initrd.part" "$initrd"
 fi
 
-ln -sfn "kernel/$kernel_version" "$VM_CACHE/current-kernel"
-ln -sfn "$(basename "$initrd")" "$VM_CACHE/current-initramfs"
+# Switched atomically (rename), for a VM starting meanwhile.
+ln -sfn "kernel/$kernel_version" "$VM_CACHE/.current-kernel" && mv -Tf "$VM_CACHE/.current-kernel" "$VM_CACHE/current-kernel"
+ln -sfn "$(basename "$initrd")" "$VM_CACHE/.current-initramfs" \
+  && mv -Tf "$VM_CACHE/.current-initramfs" "$VM_CACHE/current-initramfs"
 say "ready: kernel $kernel_version, cache $VM_CACHE"
