@@ -66,7 +66,7 @@ def dynamics_floor(repeat: int = 20_000) -> tuple[float, float]:
     100 points with Pinocchio's abaInParallel/rneaInParallel on one thread: what no Python can beat."""
     import pinocchio as pin
 
-    from hilctl.experiment import load_robot
+    from hilctl.builders import load_robot
 
     model = load_robot(load_profile("sim")).nominal
     data, rng = model.createData(), np.random.default_rng(0)

@@ -128,7 +128,7 @@ class ServedArm:
 
 def serve(lp: LoadedProfile, interface: str | None, channel: str | None) -> ServedArm:
     """`hilctl emulate`: the profile's arm, emulated, on the profile's (or the given) bus."""
-    from hilctl.experiment import load_robot, make_plant
+    from hilctl.builders import load_robot, make_plant
 
     robot = load_robot(lp)
     return ServedArm(lp, robot, interface or lp.profile.bus.interface, channel or lp.profile.bus.channel,

@@ -1,0 +1,102 @@
+"""The parts of an experiment built from a validated profile: the robot, the simulated arm, the
+observer, the controller and the reference. Both a run (hilctl.experiment) and an emulated arm
+(hilctl.canrun, hilctl.emulator) build from here."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hilctl import controllers as ctl
+from hilctl import observers as obs
+from hilctl.disturbance import Disturbance
+from hilctl.errors import ProfileError
+from hilctl.model import Robot, build_robot, load_urdf, urdf_path
+from hilctl.plants.sim import SimPlant
+from hilctl.profile import LoadedProfile, Profile
+from hilctl.trajectory import Sine
+
+
+def per_joint(lp: LoadedProfile, key: str, n: int) -> np.ndarray:
+    """The profile's per-joint value at dotted `key` as an n-vector: a scalar applies to every joint."""
+    value = lp.profile
+    for part in key.split("."):
+        value = getattr(value, part)
+    arr = np.atleast_1d(np.asarray(value, dtype=float))
+    if arr.size == 1:
+        return np.full(n, arr.item())
+    if arr.size != n:
+        raise ProfileError(f"{lp.where(key)}: {arr.size} values, the robot has {n} joints")
+    return arr
+
+
+def load_robot(lp: LoadedProfile) -> Robot:
+    p = lp.profile
+    path = urdf_path(p.robot.urdf, lp.source.parent)
+    nominal = load_urdf(path)
+    return build_robot(
+        nominal,
+        path,
+        armature=per_joint(lp, "robot.armature", nominal.nv),
+        mass_scale=p.plant.uncertainty.mass_scale,
+        inertia_scale=p.plant.uncertainty.inertia_scale,
+    )
+
+
+def make_observer(kind: str, p: Profile, robot: Robot, dt: float) -> obs.Observer:
+    if kind == "none":
+        return obs.FiniteDifference(robot.n, dt)
+    dyn = obs.NominalDynamics(robot.nominal)
+    if kind == "eso":
+        c = p.observer.eso
+        return obs.HanESO(dyn, dt, c.omega0, c.alpha1, c.alpha2, c.delta)
+    k = p.observer.kalman
+    if kind == "ekf-eso":
+        return obs.EkfEso(dyn, dt, k.omega0, k.measurement_std)
+    return obs.KfEso(dyn, dt, k.omega0, k.measurement_std)
+
+
+def make_controller(name: str, lp: LoadedProfile, robot: Robot) -> ctl.Controller:
+    preset = ctl.PRESETS[name]
+    c = lp.profile.controller
+    if preset.reaching is None:
+        return ctl.ComputedTorquePD(
+            robot.nominal,
+            per_joint(lp, "controller.ctc.kp", robot.n),
+            per_joint(lp, "controller.ctc.kd", robot.n),
+        )
+    surface = ctl.Surface(**c.surface.model_dump())
+    r = c.reaching
+    if preset.reaching == "classic":
+        reaching = ctl.ClassicReaching(r.epsilon, r.k)
+    else:
+        reaching = ctl.ImprovedReaching(r.epsilon, r.k, r.gain_rate, r.eta, r.boundary)
+    return ctl.Nftsmc(robot.nominal, name, surface, reaching)
+
+
+def make_plant(lp: LoadedProfile, robot: Robot, dt: float) -> SimPlant:
+    p = lp.profile
+    n, pl = robot.n, p.plant
+    d = p.disturbance
+    try:
+        disturbance = Disturbance(d.kind, n, d.scale, per_joint(lp, "disturbance.values", n))
+    except ValueError as exc:
+        raise ProfileError(f"{lp.where('disturbance.kind')}: {exc}") from None
+    return SimPlant(
+        robot,
+        dt=dt,
+        substeps=pl.substeps,
+        disturbance=disturbance,
+        viscous=per_joint(lp, "plant.friction.viscous", n),
+        coulomb=per_joint(lp, "plant.friction.coulomb", n),
+        coulomb_velocity=pl.friction.coulomb_velocity,
+        noise_std=pl.noise_std,
+        quantization=pl.quantization,
+        rng=np.random.default_rng(p.seed),
+        q0=per_joint(lp, "plant.q0", n),
+        v0=per_joint(lp, "plant.v0", n),
+    )
+
+
+def make_trajectory(lp: LoadedProfile, n: int) -> Sine:
+    return Sine(*(per_joint(lp, f"trajectory.{key}", n)
+                  for key in ("amplitude", "omega", "phase", "offset")))
