@@ -24,12 +24,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--profile", default="canbus")
     parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a profile override")
+    parser.add_argument("--emulator", default="process", choices=["process", "thread"],
+                        help="the emulated arm in its own process (what --emulate does), or in this one")
     parser.add_argument("--switch-interval-us", type=float, default=experiment.GIL_SWITCH_S * 1e6)
     args = parser.parse_args()
     experiment.GIL_SWITCH_S = args.switch_interval_us * 1e-6
     with tempfile.TemporaryDirectory() as tmp:
-        lp = load_profile(args.profile, [f"log.dir={tmp}", f"duration_s={args.seconds}"])
-        result = Experiment(lp, lp.profile.controllers[0], emulate=True).run()
+        lp = load_profile(args.profile, [f"log.dir={tmp}", f"duration_s={args.seconds}", *args.set])
+        result = Experiment(lp, lp.profile.controllers[0], emulate=args.emulator).run()
         t = result.outcome.timing
         log = read_log(result.log_path)
         compute = log.timing["observe"] + log.timing["control"] + log.timing["shape"]

@@ -1,20 +1,29 @@
 """Everything a run on a CAN bus needs besides the loop: the driver from the profile, the bus-load
-check, the bus (or an emulated arm on a virtual bus), the preflight, and tidy closing."""
+check, the bus (or an emulated arm: in its own process, in this one, or in lockstep), the preflight, and
+tidy closing."""
 
 from __future__ import annotations
 
 import itertools
 import os
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
+import can
 import numpy as np
 
 from hilctl import driver as drivers
-from hilctl.emulator import EmulatedArm, EmulatorServer, InjectedFaults
+from hilctl.builders import load_robot, make_plant
+from hilctl.emulator import EmulatedArm, EmulatorServer, InjectedFaults, ServedThread
+from hilctl.emulator_process import EmulatorProcess
 from hilctl.errors import HilctlError, ProfileError
+from hilctl.lockstep import LockstepBus, SteppedTime
 from hilctl.model import Robot
-from hilctl.plants.can import CanPlant, CanTransport, check_bus_load, open_bus
+from hilctl.plants.can import BusError, CanPlant, CanTransport, check_bus_load, open_bus
 from hilctl.profile import LoadedProfile
+from hilctl.socketcand import DEFAULT_PORT, SocketcandServerBus
 
 _virtual_channels = itertools.count(1)
 
@@ -70,69 +79,69 @@ def injected_faults(lp: LoadedProfile, n: int) -> InjectedFaults:
 
 
 class EmulatedCanPlant(CanPlant):
-    """The CAN plant of an in-process emulated arm: same code path, plus the arm's ground truth."""
+    """The CAN plant of an emulated arm: the same code path, plus the arm's ground truth."""
 
     has_truth = True
 
-    def __init__(self, driver, transport, reply_timeout_s, arm: EmulatedArm):
+    def __init__(self, driver, transport, reply_timeout_s, truth: Callable[[], tuple]):
         super().__init__(driver, transport, reply_timeout_s)
-        self.arm = arm
-
-    def truth(self):
-        return self.arm.truth()
+        self.truth = truth
 
 
 class ServedArm:
-    """An emulated arm answering on a bus: the profile's device side over the simulated arm."""
+    """An emulated arm answering on a bus: the profile's device side over the simulated arm. With a
+    `clock` and no interface it has no bus of its own (lockstep: hilctl.lockstep connects it)."""
 
-    def __init__(self, lp: LoadedProfile, robot: Robot, interface: str, channel: str, sim_plant_factory):
+    def __init__(self, lp: LoadedProfile, interface: str | None, channel: str, host: str = "127.0.0.1",
+                 port: int = DEFAULT_PORT, clock: Callable[[], float] = time.monotonic):
         p = lp.profile
+        self.robot = robot = load_robot(lp)
         info = drivers.load(p.driver.name)
         if info.device is None:
             raise HilctlError(f"driver {info.name!r} has no emulated device")
-        self.interface, self.channel = interface, channel
+        self.interface, self.channel = interface or "lockstep", channel
+        self.host = self.port = None
         try:
             device = info.device(dict(p.driver.params), robot.n)
             host_view = info.driver(dict(p.driver.params), robot.n)  # tells the joints of replies apart
         except drivers.DriverError as exc:
             raise ProfileError(f"{lp.source}: {exc}") from None
-        self.arm = EmulatedArm(sim_plant_factory(1.0 / p.emulator.physics_rate_hz), p.emulator.watchdog_s,
-                               injected_faults(lp, robot.n))
-        self.bus = open_bus(interface, channel, p.bus.bitrate, device.request_filters())
+        physics = make_plant(lp, robot, 1.0 / p.emulator.physics_rate_hz)
+        self.arm = EmulatedArm(physics, p.emulator.watchdog_s, injected_faults(lp, robot.n), clock)
+        self.bus = None
+        if interface == "socketcand":
+            try:
+                self.bus = SocketcandServerBus(channel, host, port)  # no filters: the device ignores others
+            except can.CanError as exc:
+                raise BusError(f"cannot serve socketcand: {exc}") from None
+            self.host, self.port = self.bus.host, self.bus.port
+        elif interface is not None:
+            self.bus = open_bus(interface, channel, p.bus.bitrate, device.request_filters())
         try:
-            self.server = EmulatorServer(self.bus, device, self.arm, host_view)
+            self.server = EmulatorServer(device, self.arm, host_view, self.bus.send if self.bus else None, self.bus)
         except BaseException:
-            self.bus.shutdown()
+            self.close()
             raise
-        self.arm.start()
 
-    @property
-    def handled(self) -> int:
-        return self.server.handled
-
-    @property
-    def errors(self) -> int:
-        return self.server.errors
+    def describe(self) -> str:
+        where = f" at {self.host}:{self.port}" if self.port is not None else ""
+        return f"{self.interface}:{self.channel}{where}"
 
     def close(self) -> None:
-        self.server.close()
-        self.bus.shutdown()
-        self.arm.stop()
-
-    def __enter__(self) -> ServedArm:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+        if getattr(self, "server", None) is not None:
+            self.server.close()
+        if self.bus is not None:
+            self.bus.shutdown()
 
 
-def serve(lp: LoadedProfile, interface: str | None, channel: str | None) -> ServedArm:
-    """`hilctl emulate`: the profile's arm, emulated, on the profile's (or the given) bus."""
-    from hilctl.builders import load_robot, make_plant
+EMULATE_MODES = ("process", "thread", "lockstep")
 
-    robot = load_robot(lp)
-    return ServedArm(lp, robot, interface or lp.profile.bus.interface, channel or lp.profile.bus.channel,
-                     lambda dt: make_plant(lp, robot, dt))
+
+def emulator_bus(lp: LoadedProfile) -> tuple[str, str]:
+    """Where `--emulate` puts the arm: SocketCAN vcan0 where one is up, else socketcand on 127.0.0.1."""
+    if vcan0_up():
+        return "socketcan", "vcan0"
+    return "socketcand", lp.profile.bus.channel
 
 
 @dataclass
@@ -145,49 +154,82 @@ class PreflightRow:
 
 
 class CanSession:
-    """The bus (and, with emulate, the emulated arm) of one CAN run. Close it in every case."""
+    """The bus (and, when emulated, the emulated arm) of one CAN run. Close it in every case.
 
-    def __init__(self, lp: LoadedProfile, robot: Robot, host: drivers.Driver, emulate: bool,
-                 interface: str | None, channel: str | None, sim_plant_factory):
+    emulate: None (the profile's bus), "process" (the arm in a child process: what --emulate means),
+    "thread" (in this process, on python-can's virtual bus) or "lockstep" (inside the exchange, on the
+    stepped `time`; hilctl.lockstep)."""
+
+    def __init__(self, lp: LoadedProfile, robot: Robot, host: drivers.Driver, emulate: str | None,
+                 interface: str | None, channel: str | None, time: SteppedTime | None = None):
         p = lp.profile
         self.lp, self.robot, self.host = lp, robot, host
         self.emulated = emulate
-        self.interface = "virtual" if emulate and interface is None else (interface or p.bus.interface)
-        self.channel = (f"hilctl-emulated-{os.getpid()}-{next(_virtual_channels)}"
-                        if emulate and channel is None else (channel or p.bus.channel))
-        self.server = self.arm = None
+        self.process: EmulatorProcess | None = None
+        self.served: ServedArm | None = None
+        self.thread: ServedThread | None = None
         self.transport: CanTransport | None = None
+        self.interface, self.channel = interface or p.bus.interface, channel or p.bus.channel
+        timeout = reply_timeout(lp, host)
+        truth = None
         try:
-            if emulate:
-                self._start_emulator(sim_plant_factory)
-            bus = open_bus(self.interface, self.channel, p.bus.bitrate, host.reply_filters())
+            if emulate == "process":
+                if interface is None:
+                    self.interface, self.channel = emulator_bus(lp)
+                self.process = EmulatorProcess(lp, self.interface, self.channel, robot.n)
+                options = {"host": self.process.host, "port": self.process.port} if self.process.port else {}
+                bus = open_bus(self.interface, self.channel, p.bus.bitrate, host.reply_filters(), **options)
+                truth = self.process.truth.read
+            elif emulate == "thread":
+                self.interface = "virtual"
+                self.channel = f"hilctl-emulated-{os.getpid()}-{next(_virtual_channels)}"
+                self.served = ServedArm(lp, self.interface, self.channel)
+                self.thread = ServedThread(self.served.server, self.served.bus)
+                bus = open_bus(self.interface, self.channel, p.bus.bitrate, host.reply_filters())
+                truth = self.served.arm.truth
+            elif emulate == "lockstep":
+                self.interface = self.channel = "lockstep"
+                self.served = ServedArm(lp, None, self.channel, clock=time)
+                bus = LockstepBus(time, can_filters=host.reply_filters())
+                bus.connect(self.served.server)
+                self.served.arm.start()
+                truth = self.served.arm.truth
+            else:
+                options = {"host": p.bus.host, "port": p.bus.port} if self.interface == "socketcand" else {}
+                bus = open_bus(self.interface, self.channel, p.bus.bitrate, host.reply_filters(), **options)
             self.transport = CanTransport(bus)
         except BaseException:
             self.close()
             raise
-        timeout = reply_timeout(lp, host)
-        plant_cls = EmulatedCanPlant if emulate else CanPlant
-        extra = (self.arm,) if emulate else ()
-        self.plant = plant_cls(host, self.transport, timeout, *extra)
+        self.plant = (CanPlant(host, self.transport, timeout) if truth is None
+                      else EmulatedCanPlant(host, self.transport, timeout, truth))
 
-    def _start_emulator(self, sim_plant_factory) -> None:
-        self.server = ServedArm(self.lp, self.robot, self.interface, self.channel, sim_plant_factory)
-        self.arm = self.server.arm
+    @property
+    def arm(self) -> EmulatedArm | None:
+        """The emulated arm, where it lives in this process (in lockstep or on a thread)."""
+        return None if self.served is None else self.served.arm
+
+    def describe(self) -> str:
+        """The bus, for the run's header: which interface, and what is on its far end."""
+        if self.process is not None:
+            return self.process.describe()
+        if self.emulated:
+            return f"{self.interface}:{self.channel} (emulated arm, in this process)"
+        return f"{self.interface}:{self.channel}"
 
     def realtime_threads(self) -> tuple[int, ...]:
-        """The threads the loop waits on, for the loop's real-time priority: the bus reader, and the one
-        an in-process emulated arm answers on (real motors are never starved by the host's load). Not the
-        arm's physics: it does not block when it falls behind, and under SCHED_FIFO that would starve the
-        machine."""
+        """The threads the loop waits on, for the loop's real-time priority: the bus reader, and an
+        in-process emulated arm's (real motors are never starved by the host's load)."""
         threads = self.transport.reader_threads()
-        if self.server is not None:
-            threads += self.server.server.threads()
+        if self.thread is not None:
+            threads += self.thread.threads()
         return threads
 
     @property
     def needs_consent(self) -> bool:
-        """Torque on anything but python-can's in-process virtual bus is a real arm, or may be."""
-        return self.interface != "virtual"
+        """Torque on anything but an emulated arm or python-can's in-process virtual bus is a real arm,
+        or may be."""
+        return not self.emulated and self.interface != "virtual"
 
     def preflight(self) -> list[PreflightRow]:
         states = self.host.probe(self.transport)
@@ -204,8 +246,12 @@ class CanSession:
     def close(self) -> None:
         if self.transport is not None:
             self.transport.close()
-        if self.server is not None:
-            self.server.close()
+        if self.thread is not None:
+            self.thread.close()
+        if self.served is not None:
+            self.served.close()
+        if self.process is not None:
+            self.process.close()
 
 
 def can_interfaces_available() -> bool:
@@ -216,5 +262,13 @@ def can_interfaces_available() -> bool:
         socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
         return True
     except (AttributeError, OSError):
+        return False
+
+
+def vcan0_up() -> bool:
+    flags = Path("/sys/class/net/vcan0/flags")
+    try:
+        return can_interfaces_available() and bool(int(flags.read_text(), 16) & 0x1)  # IFF_UP
+    except (OSError, ValueError):
         return False
 

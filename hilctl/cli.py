@@ -8,6 +8,7 @@ from __future__ import annotations
 import logging
 import signal
 import sys
+import threading
 from pathlib import Path
 
 import typer
@@ -38,8 +39,9 @@ def run(
         help="Run only this strategy: nftsmc, e-nftsmc, e-e-nftsmc or ctc-pd (profile: controllers)."),
     seed: int | None = typer.Option(None, "--seed", help="Seed of the measurement noise (profile: seed)."),
     emulate: bool = typer.Option(
-        False, "--emulate", help="CAN profiles: run the whole CAN path against an emulated arm on python-can's "
-                                 "in-process virtual bus instead of the hardware."),
+        False, "--emulate", help="CAN profiles: run the whole CAN path against an emulated arm in a process of "
+                                 "its own instead of the hardware (over vcan0 where it is up, else socketcand on "
+                                 "127.0.0.1; with --interface virtual, in this process)."),
     interface: str | None = typer.Option(None, "--interface", help="CAN profiles: python-can interface "
                                                                   "(profile: bus.interface), e.g. socketcan."),
     channel: str | None = typer.Option(None, "--channel", help="CAN profiles: channel (profile: bus.channel), "
@@ -374,27 +376,39 @@ def sweep(
 def emulate(
     profile: str = typer.Option("canbus", "--profile", "-p", help="A CAN profile: its driver, IDs and arm."),
     set_: list[str] | None = typer.Option(None, "--set", metavar="KEY=VALUE", help="Override any profile key."),
-    interface: str = typer.Option("socketcan", "--interface", help="python-can interface."),
-    channel: str = typer.Option("vcan0", "--channel", help="Channel: a virtual bus (never the arm's own)."),
+    interface: str = typer.Option(
+        "socketcand", "--interface",
+        help="python-can interface: socketcand (a server on 127.0.0.1, no kernel CAN needed) or e.g. socketcan."),
+    channel: str | None = typer.Option(
+        None, "--channel", help="Channel: socketcand's channel name (default: the profile's bus.channel), or a "
+                                "virtual bus such as vcan0 (never the arm's own)."),
+    port: int = typer.Option(29536, "--port", help="socketcand: the TCP port on 127.0.0.1 (0: any free one)."),
 ) -> None:
-    """Serve an emulated arm on a bus: the device side of the profile's driver, backed by the simulated
-    arm, answering like the hardware (until Ctrl-C). Defaults to vcan0, not the profile's bus: an
-    emulated arm on the real arm's bus would answer in its place."""
-    import time
-
-    from hilctl.canrun import serve
+    """Serve an emulated arm: the device side of the profile's driver, backed by the simulated arm,
+    answering like the hardware (until Ctrl-C), for a `hilctl run` in a second terminal. By default a
+    socketcand server on 127.0.0.1:29536 (then `hilctl run -p PROFILE --interface socketcand`); with
+    `--interface socketcan --channel vcan0`, on a virtual SocketCAN bus. Never on the real arm's bus: an
+    emulated arm there would answer in its place."""
+    from hilctl.canrun import ServedArm
+    from hilctl.emulator import serve
     from hilctl.profile import load_profile
 
     lp = load_profile(profile, set_ or [])
     _stop_on(signal.SIGTERM, signal.SIGHUP)
-    with serve(lp, interface, channel) as server:
-        console.print(f"emulating {lp.profile.driver.name} arm of profile {lp.source.stem} on "
-                      f"{server.interface}:{server.channel} — Ctrl-C to stop", highlight=False)
-        try:
-            while True:
-                time.sleep(0.2)
-        except KeyboardInterrupt:
-            console.print(f"stopped; handled {server.handled} frames, {server.errors} errors", highlight=False)
+    served = ServedArm(lp, interface, channel or lp.profile.bus.channel, port=port)
+    try:
+        console.print(f"emulating the {lp.profile.driver.name} arm of profile {lp.source.stem} on "
+                      f"{served.describe()} — Ctrl-C to stop", highlight=False)
+        if interface == "socketcand":
+            where = "" if served.port == lp.profile.bus.port else f" --set bus.port={served.port}"
+            console.print(f"connect with: hilctl run -p {profile} --interface socketcand{where}", highlight=False)
+        served.arm.start()
+        serve(served.server, served.bus, threading.Event())
+    except KeyboardInterrupt:
+        console.print(f"stopped; handled {served.server.handled} frames, {served.server.errors} errors",
+                      highlight=False)
+    finally:
+        served.close()
 
 
 @app.command()

@@ -1,16 +1,25 @@
 """An emulated arm on a CAN bus: the device side of a driver, backed by the simulated arm.
 
-It behaves like the hardware: the physics runs on its own clock, a reply carries the state from
-before the command it answers, a motor that stops hearing commands disables itself (CAN-timeout
-watchdog), disabled joints hold still (brakes), and faults can be injected: a joint stops replying,
-replies with the wrong length or on the wrong ID, a motor raises a fault flag, replies come late, the
-whole arm dies.
+It behaves like the hardware: a reply carries the state from before the command it answers, a motor
+that stops hearing commands disables itself (CAN-timeout watchdog), disabled joints hold still
+(brakes), and faults can be injected: a joint stops replying, replies with the wrong length or on the
+wrong ID, a motor raises a fault flag, replies come late, the whole arm dies.
+
+Time is injected. Served on a bus (`serve`), the arm runs on the wall clock in one thread that answers
+frames and integrates the physics between them — in a process of its own for `--emulate` and `hilctl
+emulate` (hilctl.emulator_process), so that the host's loop and the arm never wait for each other's
+interpreter. In lockstep (hilctl.lockstep) the same arm and server run inside the host's exchange on a
+stepped clock, so that what a test checks cannot depend on the machine's speed.
 """
 
 from __future__ import annotations
 
+import heapq
+import itertools
+import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
@@ -18,6 +27,8 @@ import numpy as np
 
 from hilctl.driver import Device, Driver
 from hilctl.plants.sim import SimPlant
+
+MAX_CATCH_UP_STEPS = 20  # physics this far behind the clock skips ahead instead of bursting
 
 
 @dataclass
@@ -34,13 +45,18 @@ class InjectedFaults:
 
 
 class EmulatedArm:
-    """The simulated arm behind the emulated motors, integrated in real time on its own thread."""
+    """The simulated arm behind the emulated motors. It does not run by itself: `advance_to` integrates
+    it up to a time of its clock (the wall clock when served on a bus, a stepped one in lockstep).
+    `on_step` (if set) is called after each advance that moved the arm, e.g. to publish its ground truth."""
 
-    def __init__(self, plant: SimPlant, watchdog_s: float, faults: InjectedFaults | None = None):
+    def __init__(self, plant: SimPlant, watchdog_s: float, faults: InjectedFaults | None = None,
+                 clock: Callable[[], float] = time.monotonic):
         self.plant = plant
         self.n = plant.q.shape[0]
         self.watchdog_s = watchdog_s
         self.faults = faults or InjectedFaults()
+        self.clock = clock
+        self.on_step: Callable[[EmulatedArm], None] | None = None
         self._tau = np.zeros(self.n)
         self._enabled = np.zeros(self.n, bool)
         self._zero = np.zeros(self.n)
@@ -48,10 +64,9 @@ class EmulatedArm:
         self._cleared: set[int] = set()
         self._trips: set[int] = set()  # joints the CAN-timeout watchdog disabled
         self.watchdog_trips = 0
-        self._lock = threading.RLock()
-        self._stop = threading.Event()
-        self._t0 = time.monotonic()
-        self._thread = threading.Thread(target=self._physics, name="emulated-arm", daemon=True)
+        self._lock = threading.RLock()  # an in-process host reads the truth from its own thread
+        self._t0 = clock()
+        self._steps = 0  # physics steps since start: the arm's own time is steps · dt
 
     # --- the EmulatedArm protocol of hilctl.driver ---
 
@@ -62,14 +77,14 @@ class EmulatedArm:
 
     def set_torque(self, joint: int, tau: float) -> None:
         with self._lock:
-            self._last_command[joint] = time.monotonic()
+            self._last_command[joint] = self.clock()
             if self._enabled[joint] and self.fault(joint) is None:
                 self._tau[joint] = tau
 
     def set_enabled(self, joint: int, enabled: bool) -> None:
         with self._lock:
             self._enabled[joint] = enabled
-            self._last_command[joint] = time.monotonic()
+            self._last_command[joint] = self.clock()
             if enabled:
                 self._trips.discard(joint)
             else:
@@ -102,8 +117,16 @@ class EmulatedArm:
             q, v, d = self.plant.truth()
             return q - self._zero, v.copy(), d.copy()
 
+    def start(self) -> None:
+        """Time zero of the injected faults and of the physics."""
+        self._t0, self._steps = self.clock(), 0
+
     def now(self) -> float:
-        return time.monotonic() - self._t0
+        return self.clock() - self._t0
+
+    def next_step_at(self) -> float:
+        """The clock time at which the physics is next due."""
+        return self._t0 + (self._steps + 1) * self.plant.dt
 
     def silent(self, joint: int) -> bool:
         dead = self.faults.die_at_s is not None and self.now() >= self.faults.die_at_s
@@ -129,70 +152,74 @@ class EmulatedArm:
         late = self.faults.late_from_s
         return self.faults.late_s if late is not None and self.now() >= late else 0.0
 
-    def _physics(self) -> None:
+    def check_watchdog(self, at: float | None = None) -> None:
+        """Disable every enabled motor that has heard no command for longer than its CAN timeout."""
+        now = self.clock() if at is None else at
+        with self._lock:
+            expired = self._enabled & (now - self._last_command > self.watchdog_s)
+            for j in np.flatnonzero(expired):
+                self._enabled[j] = False
+                self._tau[j] = 0.0
+                self._trips.add(int(j))
+                self.watchdog_trips += 1
+
+    def advance_to(self, now: float, max_steps: int | None = None) -> None:
+        """Integrate the physics steps due by clock time `now` (at most `max_steps` of them), the watchdog
+        checked at each step's time. Far behind (a stalled machine), it skips the lost steps rather than
+        bursting through them."""
         dt = self.plant.dt
-        next_t = time.monotonic()
-        while not self._stop.is_set():
+        due = math.floor((now - self._t0) / dt + 1e-9)
+        if due - self._steps > MAX_CATCH_UP_STEPS:
+            self._steps = due - 1
+        if max_steps is not None:
+            due = min(due, self._steps + max_steps)
+        moved = due > self._steps
+        while self._steps < due:
+            self._steps += 1
             with self._lock:
-                now = time.monotonic()
-                expired = self._enabled & (now - self._last_command > self.watchdog_s)
-                for j in np.flatnonzero(expired):
-                    self._enabled[j] = False
-                    self._tau[j] = 0.0
-                    self._trips.add(int(j))
-                    self.watchdog_trips += 1
+                self.check_watchdog(self._t0 + self._steps * dt)
                 held_q, held = self.plant.q.copy(), ~self._enabled
                 self.plant.exchange(np.where(self._enabled, self._tau, 0.0))
                 # Disabled joints are braked: they keep their position and do not move.
                 self.plant.q[held] = held_q[held]
                 self.plant.v[held] = 0.0
-            next_t += dt
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            else:
-                next_t = time.monotonic()  # fell behind: skip, as a real clock would not burst
-
-    def start(self) -> None:
-        self._t0 = time.monotonic()
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=1.0)
+        if moved and self.on_step is not None:
+            self.on_step(self)
 
 
-class _SilencingBus:
-    """The bus as the device side sees it: frames of joints told to be silent never leave."""
+class _ServerBus:
+    """The bus as the device's canopen network sees it: its frames go out through the server (faults)."""
 
-    def __init__(self, bus: can.BusABC, server: EmulatorServer):
-        self._bus, self._server = bus, server
+    def __init__(self, server: EmulatorServer):
+        self._server = server
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._server.send(msg)
 
-    def __getattr__(self, name):
-        return getattr(self._bus, name)
+    def send_periodic(self, *args, **kwargs):
+        return self._server.bus.send_periodic(*args, **kwargs)
 
 
-class EmulatorServer(can.Listener):
-    """Answers the host on a bus as the device side of the driver would. The host driver (same
-    parameters) tells which joint a reply belongs to, for the injected faults."""
+class EmulatorServer:
+    """Answers the host as the device side of the driver would: frames in (`receive`), replies out
+    through `transmit`, or held back (late replies) until `send_due` sends them. The host driver (same
+    parameters) tells which joint a reply belongs to, for the injected faults. Not thread-safe: one
+    thread (or the lockstep exchange) drives it."""
 
-    def __init__(self, bus: can.BusABC, device: Device, arm: EmulatedArm, host: Driver):
-        self.bus, self.device, self.arm, self.host = bus, device, arm, host
+    def __init__(self, device: Device, arm: EmulatedArm, host: Driver,
+                 transmit: Callable[[can.Message], None] | None, bus: can.BusABC | None = None):
+        self.device, self.arm, self.host, self.bus = device, arm, host, bus
+        self.transmit = transmit or (lambda msg: None)  # lockstep connects its own later
         self.errors = 0
         self.handled = 0
-        self.notifier = can.Notifier(bus, [self], timeout=0.05)
+        self._held: list[tuple[float, int, can.Message]] = []  # (due, seq, frame): late replies
+        self._seq = itertools.count()
+        self.network = None
         attach = getattr(device, "attach", None)
         if attach is not None:  # protocols whose device side lives in a canopen network (CiA 402)
             import canopen
 
-            network = canopen.Network(_SilencingBus(bus, self))
-            network.notifier = self.notifier
-            for listener in network.listeners:
-                self.notifier.add_listener(listener)
+            network = canopen.Network(_ServerBus(self))
             attach(network, arm)
             self.network = network
 
@@ -203,41 +230,88 @@ class EmulatorServer(can.Listener):
             return None
         return None if decoded is None else decoded[0]
 
-    def on_message_received(self, msg: can.Message) -> None:
+    def receive(self, msg: can.Message) -> None:
+        """One frame from the bus, answered. The watchdog is the physics' to check, at every step: the
+        arm is advanced to the present before a frame is received, so a command after a long silence
+        finds its motor already disabled."""
         try:
             for reply in self.device.handle(msg, self.arm):
                 self.send(reply)
+            if self.network is not None:
+                for listener in self.network.listeners:
+                    listener.on_message_received(msg)
             self.handled += 1
         except Exception:  # noqa: BLE001 - an emulator that dies on one frame is no emulator
             self.errors += 1
 
     def send(self, msg: can.Message) -> None:
-        joint = self._joint_of(msg)
-        if self.arm.silent(-1 if joint is None else joint):
+        f = self.arm.faults
+        if f.silent or f.malformed or f.wrong_id:  # which joint a reply is of matters only to these
+            joint = self._joint_of(msg)
+            if self.arm.silent(-1 if joint is None else joint):
+                return
+            if joint is not None:
+                msg = self.arm.garbled(joint, msg)
+        elif self.arm.silent(-1):
             return
-        if joint is not None:
-            msg = self.arm.garbled(joint, msg)
         delay = self.arm.reply_delay()
         if delay:
-            threading.Timer(delay, self._send_now, (msg,)).start()
+            heapq.heappush(self._held, (self.arm.clock() + delay, next(self._seq), msg))
         else:
-            self._send_now(msg)
+            self._transmit(msg)
 
-    def _send_now(self, msg: can.Message) -> None:
+    def next_due(self) -> float:
+        """Clock time of the next held-back reply (inf: none)."""
+        return self._held[0][0] if self._held else math.inf
+
+    def send_due(self, now: float) -> None:
+        while self._held and self._held[0][0] <= now:
+            self._transmit(heapq.heappop(self._held)[2])
+
+    def _transmit(self, msg: can.Message) -> None:
         try:
-            self.bus.send(msg, timeout=0.01)
+            self.transmit(msg)
         except can.CanError:
             self.errors += 1
 
-    def on_error(self, exc: Exception) -> None:
-        self.errors += 1
+    def close(self) -> None:
+        detach = getattr(self.device, "detach", None)
+        if detach is not None:
+            detach()
+
+
+def serve(server: EmulatorServer, bus: can.BusABC, stop: threading.Event, idle_s: float = 0.05) -> None:
+    """Serve on a bus in real time until `stop`: one thread answers each frame as it arrives, sends held
+    replies when due, and integrates the physics between frames (the arm's clock is the wall clock)."""
+    arm = server.arm
+    flush = getattr(bus, "flush_tx", lambda: None)  # a bus that queues what is sent (socketcand's server)
+    while not stop.is_set():
+        wake = min(arm.next_step_at(), server.next_due())
+        msg = bus.recv(timeout=min(max(0.0, wake - arm.clock()), idle_s))
+        while msg is not None:  # a cycle's commands are answered together, the physics after them
+            server.receive(msg)
+            msg = bus.recv(timeout=0.0)
+        now = arm.clock()
+        server.send_due(now)
+        flush()
+        arm.advance_to(now, max_steps=1)  # behind, the next step comes after another look at the bus
+
+
+class ServedThread:
+    """`serve` on its own thread of this process: the in-process form of the emulated arm (tests)."""
+
+    def __init__(self, server: EmulatorServer, bus: can.BusABC):
+        self.server, self.bus = server, bus
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=serve, args=(server, bus, self._stop), name="emulated-arm",
+                                        daemon=True)
+        server.arm.start()
+        self._thread.start()
 
     def threads(self) -> tuple[int, ...]:
-        """Native ids of the threads that read the bus and answer (python-can's Notifier readers)."""
-        return tuple(t.native_id for t in getattr(self.notifier, "_readers", []) if getattr(t, "native_id", None))
-
-    def stop(self) -> None:
-        """Notifier calls this on stop; nothing to release here."""
+        return (self._thread.native_id,) if self._thread.native_id else ()
 
     def close(self) -> None:
-        self.notifier.stop(timeout=1.0)
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.server.close()

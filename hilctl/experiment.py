@@ -19,9 +19,10 @@ import yaml
 import hilctl
 from hilctl import observers as obs
 from hilctl.builders import load_robot, make_controller, make_observer, make_plant, make_trajectory, per_joint
-from hilctl.canrun import CanSession, bus_load, injected_faults, make_driver
+from hilctl.canrun import EMULATE_MODES, CanSession, bus_load, injected_faults, make_driver
 from hilctl.clock import RealTimeClock, SimClock, tune_for_realtime, untune
 from hilctl.errors import HilctlError, LogError, ProfileError, RunLogFailed
+from hilctl.lockstep import LockstepClock, SteppedTime
 from hilctl.log import FRAMES_TOPIC, TIMING_TOPIC, RunLog
 from hilctl.loop import LoopOutcome, LoopParts, compile_kernels, run_loop, signals_held
 from hilctl.model import Robot
@@ -105,11 +106,18 @@ class Experiment:
     A CAN run opens its bus (or its emulated arm) in connect(), so that the CLI can show the
     preflight and ask for consent before run() enables torque."""
 
-    def __init__(self, lp: LoadedProfile, controller: str, emulate: bool = False,
+    def __init__(self, lp: LoadedProfile, controller: str, emulate: bool | str = False,
                  interface: str | None = None, channel: str | None = None):
+        """emulate: False (the profile's bus), True (an emulated arm in its own process; in this one on
+        `interface` virtual), or one of hilctl.canrun.EMULATE_MODES."""
         p = lp.profile
         self.lp, self.controller = lp, controller
-        self.emulate, self.interface, self.channel = emulate, interface, channel
+        if emulate is True:
+            emulate = "thread" if interface == "virtual" else "process"
+        if emulate and emulate not in EMULATE_MODES:
+            raise HilctlError(f"unknown emulation {emulate!r}; one of {', '.join(EMULATE_MODES)}")
+        self.emulate, self.interface, self.channel = emulate or None, interface, channel
+        self.time = SteppedTime() if emulate == "lockstep" else None
         self.dt = 1.0 / p.rate_hz
         self.n_cycles = max(1, round(p.duration_s * p.rate_hz))
         self.robot = robot = load_robot(lp)
@@ -133,7 +141,7 @@ class Experiment:
             if emulate:
                 injected_faults(lp, n)  # checked now, with the rest of the profile
             self.plant = None
-            clock = RealTimeClock(self.dt)
+            clock = RealTimeClock(self.dt) if self.time is None else LockstepClock(self.dt, self.time)
         else:
             self.plant = make_plant(lp, robot, self.dt)
             clock = SimClock(self.dt)
@@ -159,7 +167,7 @@ class Experiment:
         """Open the bus (and start the emulated arm); nothing is enabled yet."""
         if self.session is None:
             self.session = CanSession(self.lp, self.robot, self.host, self.emulate, self.interface, self.channel,
-                                      lambda dt: make_plant(self.lp, self.robot, dt))
+                                      self.time)
             self.plant = self.session.plant
         return self.session
 
@@ -181,8 +189,9 @@ class Experiment:
         started = time.perf_counter()
         metadata = run_metadata(lp, self.controller, self.observer_kind, self.robot, self.tau_max)
         if self.on_can:
-            metadata |= {"bus": f"{self.session.interface}:{self.session.channel}", "driver": p.driver.name,
-                         "bus_load": f"{self.bus_load:.3f}", "emulated": str(self.emulate).lower()}
+            metadata |= {"bus": self.session.describe(), "driver": p.driver.name,
+                         "bus_load": f"{self.bus_load:.3f}", "emulated": str(bool(self.emulate)).lower(),
+                         "emulator": self.emulate or "none"}
         try:
             log = log_type(path, self.robot.n, self.plant.has_truth, metadata, lossless=not self.on_can,
                          extra_topics=(TIMING_TOPIC, FRAMES_TOPIC) if self.on_can else ())
@@ -192,9 +201,11 @@ class Experiment:
         notes: list[str] = []
         outcome: LoopOutcome | None = None
         switch_interval = sys.getswitchinterval()
+        realtime = getattr(self.parts["clock"], "realtime", False)
         try:
             if self.on_can:
                 self.session.transport.sink = lambda t, d, m: log.record(FRAMES_TOPIC, t, frame_record(t, d, m))
+            if realtime:
                 notes = tune_for_realtime(p.realtime.priority, p.realtime.cpu, self.session.realtime_threads())
                 for note in notes:
                     log.event(0.0, "info", "real-time", note)
@@ -208,11 +219,12 @@ class Experiment:
             outcome = run_loop(LoopParts(log=log, plant=self.plant, **self.parts), progress)
         finally:
             with signals_held():  # a Ctrl-C now would leave the log unfinished
-                if self.on_can:
+                if realtime:
                     gc.enable()
                     gc.unfreeze()
                     untune()
                     sys.setswitchinterval(switch_interval)
+                if self.on_can:
                     counts = self.session.transport.counts
                     stopped_at = 0.0 if outcome is None else outcome.cycles * self.dt
                     log.event(stopped_at, "info", "replies",

@@ -62,6 +62,8 @@ class BusConfig(Section):
     bitrate: Annotated[int, Field(gt=0, le=8_000_000)] = 1_000_000
     max_load: Annotated[float, Field(gt=0, le=1)] = 0.8  # leave room for SDO, heartbeat, retransmissions
     reply_timeout_s: PositiveFloat | None = None  # None: half the control period
+    host: str = "127.0.0.1"  # interface socketcand: the server's address (`hilctl emulate` serves here)
+    port: Annotated[int, Field(ge=1, le=65535)] = 29536  # interface socketcand: its TCP port
 
 
 class DriverConfig(Section):

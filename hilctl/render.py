@@ -150,7 +150,7 @@ def comparison_view(comp: Comparison, metrics=COMPARED) -> Group:
 
 def preflight_table(rows, session, load: float, profile) -> Table:
     """What the arm says before torque is enabled, one row per joint."""
-    where = f"{session.interface}:{session.channel}" + (" (emulated arm)" if session.emulated else "")
+    where = session.describe()
     table = Table(title=f"preflight · {where} · bus load {load:.0%} at {profile.rate_hz:g} Hz "
                         f"(≤ {profile.bus.max_load:.0%} allowed)", title_justify="left")
     for col in ("joint", "answers", "q (rad)", "within limits", "fault"):

@@ -1,14 +1,22 @@
-"""The CAN path end to end: driver, transport, real-time loop and safety against the emulated arm on
-python-can's in-process virtual bus. Over a real SocketCAN bus (vcan0, separate processes): test_vcan.py."""
+"""The CAN path end to end: driver, transport, loop and safety against the emulated arm.
+
+What a fault test checks — which fault stops a run, when, that every motor got its disable frame, the
+reply counts — runs in lockstep (hilctl.lockstep): the emulated arm answers inside the exchange and the
+loop's clock is stepped, so the verdict is the same on a machine ten times slower. A few end-to-end runs
+use the wall clock against the emulated arm in its own process, as `hilctl run --emulate` does, at a rate
+and with bounds a slow machine holds (the reasoning is at each). Over a real SocketCAN bus: test_vcan.py.
+"""
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import can
 import mcap.reader
 import numpy as np
 import orjson
@@ -23,11 +31,20 @@ from hilctl.report import analyse
 
 HILCTL = Path(sys.executable).with_name("hilctl")
 DISABLE = bytes.fromhex("fffffffffffffffd")
+PERIOD = 1 / 400  # the CAN profiles' rate
+
+# Wall-clock runs against the arm in its own process: 100 Hz, replies awaited 4.1 ms (the default for the
+# period: the frames' 1.62 ms on the wire plus a quarter period), 10 stale cycles (100 ms) before a fault.
+# Measured on the 2-core development machine, the exchange through the child process takes p50 0.8 ms and
+# p99 1.4 ms idle; under slow-machine.sh --cpus 0.5 (half a core for host and arm together, in 1 ms
+# slices) about four times that. The profiles' own 400 Hz and 3 stale cycles are what the lockstep tests
+# hold the loop to; real-time figures at the profiles' rate are bench/can_loop.py's.
+WALL_CLOCK = ["rate_hz=100", "bus.reply_timeout_s=null", "safety.max_stale_cycles=10"]
 
 
-def emulated_run(tmp_path, *overrides, duration=1.5, profile="canbus"):
+def run(tmp_path, *overrides, duration=1.5, profile="canbus", emulate="lockstep"):
     lp = load_profile(profile, [f"log.dir={tmp_path}", f"duration_s={duration}", *overrides])
-    return Experiment(lp, "e-e-nftsmc", emulate=True).run()
+    return Experiment(lp, "e-e-nftsmc", emulate=emulate).run()
 
 
 def frames(path: Path) -> list[dict]:
@@ -35,79 +52,87 @@ def frames(path: Path) -> list[dict]:
         return [orjson.loads(m.data) for _, _, m in mcap.reader.make_reader(f).iter_messages(topics=["/can/frames"])]
 
 
+def disabled_ids(path: Path) -> set[int]:
+    return {f["id"] for f in frames(path) if f["dir"] == "tx" and bytes.fromhex(f["data"]) == DISABLE}
+
+
+# --- lockstep: behaviour, the same on any machine ---------------------------------------------------------
+
+
 @pytest.mark.parametrize("profile", ["canbus", "canbus-cia402"])
-def test_the_emulated_arm_tracks_over_the_virtual_bus(tmp_path, profile):
-    """400 Hz for 3 s: every cycle that ran is logged exactly once (skipped periods counted), the arm follows
-    the blended reference within 15 mrad on every joint, and nothing sits at the torque limit.
+def test_the_emulated_arm_tracks_in_lockstep(tmp_path, profile):
+    """400 Hz for 3 s: 1200 cycles, every reply on time, the arm follows the blended reference within 15 mrad
+    on every joint, and nothing sits at the torque limit.
 
     15 mrad: the wrists carry ~0.02 N·m, four steps of the motors' 12-bit torque code (4.9 mN·m), so
     quantisation alone costs a few mrad there (measured: 1–5 mrad mean, ≤ 12 mrad peak)."""
-    result = emulated_run(tmp_path, duration=3.0, profile=profile)
+    result = run(tmp_path, duration=3.0, profile=profile)
     assert not result.outcome.fault, result.outcome.reason
     log = read_log(result.log_path)
-    missed = result.outcome.timing["missed"]
-    assert len(log.k) == result.outcome.cycles and 1200 - missed <= len(log.k) <= 1200
-    assert log.has_truth() and log.metadata["emulated"] == "true"
+    assert len(log.k) == result.outcome.cycles == 1200 and list(log.k) == list(range(1200))
+    assert log.has_truth() and log.metadata["emulated"] == "true" and log.metadata["emulator"] == "lockstep"
     err = np.abs(log.fields["q_des"] - log.fields["q_true"])
     assert np.all(err.max(axis=0) < 15e-3), err.max(axis=0)
     limit = np.array([float(x) for x in log.metadata["torque_limit"].split(",")])
     at_limit = np.mean(np.abs(log.fields["tau_applied"]) >= limit * 0.999, axis=0)
     assert np.all(at_limit < 0.01), at_limit
-    # Timing per cycle, raw frames both ways, and the run's reply counts are all in the log.
-    assert len(log.timing["lateness"]) == len(log.k) and np.all(np.isfinite(log.timing["read"]))
+    counts = result.replies
+    assert counts.missing == counts.late == counts.malformed == 0 and counts.expected == 6 * 1199
     dirs = {f["dir"] for f in frames(result.log_path)}
     assert dirs == {"tx", "rx"} and log.frames >= 12 * len(log.k)
     assert log.metadata["driver"] == {"canbus": "mit", "canbus-cia402": "cia402"}[profile]
-    # The report of a CAN log has the loop's timing, from /hil/timing, matching the run's own summary.
-    timing = analyse(log).to_json()["timing"]
-    assert timing["cycles"] == len(log.k) and timing["missed"] <= missed  # a skip after the last cycle is not logged
-    assert timing["max"] == pytest.approx(result.outcome.timing["max"])
-    assert result.replies.success_rate > 0.98
+
+
+def test_a_lockstep_run_is_the_same_run_every_time(tmp_path):
+    """Two runs of one profile give the same frames at the same times and the same trajectory, bit for bit:
+    nothing in lockstep depends on the machine."""
+    a = run(tmp_path / "a", "emulator.faults.silent={4: 0.7}")
+    b = run(tmp_path / "b", "emulator.faults.silent={4: 0.7}")
+    assert a.outcome.reason == b.outcome.reason and a.outcome.cycles == b.outcome.cycles
+    assert frames(a.log_path) == frames(b.log_path)
+    la, lb = read_log(a.log_path), read_log(b.log_path)
+    assert all(np.array_equal(la.fields[k], lb.fields[k]) for k in la.fields)
 
 
 def test_a_joint_that_stops_answering_stops_the_run_safely(tmp_path):
-    """Joint 3 goes silent at 0.5 s: the run stops on the third cycle without its reply
-    (max_stale_cycles = 3), the fault is in the log, and every motor got its disable frame."""
-    result = emulated_run(tmp_path, "emulator.faults.silent={3: 0.5}")
-    assert result.outcome.fault and "no feedback from joint 3" in result.outcome.reason
+    """Joint 3 goes silent at 0.5 s: the run stops on the third cycle without its reply (max_stale_cycles
+    = 3), the fault is in the log, and every motor got its disable frame."""
+    result = run(tmp_path, "emulator.faults.silent={3: 0.5}")
+    assert result.outcome.fault and "no feedback from joint 3 for 3 cycles" in result.outcome.reason
     log = read_log(result.log_path)
     assert [e["kind"] for e in log.events][:3] == ["start", "fault", "stop"]
     rx3 = [f["t"] for f in frames(result.log_path) if f["dir"] == "rx" and f["id"] == 0x13]  # MST_ID 3
-    last_reply, stopped = max(rx3), log.t[-1]
-    # 3 stale cycles make the fault; the frames' and the cycles' clocks start a few ms apart and a busy
-    # machine may skip a period, hence up to 8 periods between the last reply and the last cycle.
-    assert stopped - last_reply <= 8 / 400
-    disables = {f["id"] for f in frames(result.log_path) if f["dir"] == "tx" and bytes.fromhex(f["data"]) == DISABLE}
-    assert disables == {1, 2, 3, 4, 5, 6}
+    # The last reply came in the last exchange before 0.5 s; three exchanges without it follow, the
+    # third of which faults before its cycle is logged: the last logged cycle is two periods after it.
+    assert log.t[-1] - max(rx3) == pytest.approx(2 * PERIOD, abs=1e-9)
+    assert disabled_ids(result.log_path) == {1, 2, 3, 4, 5, 6}
 
 
 @pytest.mark.parametrize("profile", ["canbus", "canbus-cia402"])
 def test_a_motor_fault_flag_stops_the_run(tmp_path, profile):
-    result = emulated_run(tmp_path, "emulator.faults.motor_fault={2: [0.5, overcurrent]}", profile=profile)
+    result = run(tmp_path, "emulator.faults.motor_fault={2: [0.5, overcurrent]}", profile=profile)
     assert result.outcome.fault and "joint 2 reports a motor fault" in result.outcome.reason
     log = read_log(result.log_path)
     fault = next(e for e in log.events if e["kind"] == "fault")
-    assert "joint 2" in fault["reason"] and log.t[-1] < 0.6
+    assert "joint 2" in fault["reason"] and 0.5 - 2 * PERIOD < log.t[-1] < 0.5 + 2 * PERIOD
 
 
 def test_a_silent_drive_stops_a_cia402_run(tmp_path):
-    result = emulated_run(tmp_path, "emulator.faults.silent={5: 0.5}", profile="canbus-cia402")
-    assert result.outcome.fault and "no feedback from joint 5" in result.outcome.reason
-    assert read_log(result.log_path).t[-1] < 0.5 + 5 / 400
+    result = run(tmp_path, "emulator.faults.silent={5: 0.5}", profile="canbus-cia402")
+    assert result.outcome.fault and "no feedback from joint 5 for 3 cycles" in result.outcome.reason
+    assert 0.5 < read_log(result.log_path).t[-1] <= 0.5 + 3 * PERIOD
 
 
 def test_late_replies_are_counted_not_used_as_fresh(tmp_path):
-    """Replies held back by 1.5 ms from 0.5 s arrive after the cycle's 1.9 ms deadline: the cycle counts
-    them missing, the next exchange discards them as late instead of taking them for fresh feedback.
-    (A reply late by more than a whole period cannot be told from a fresh one: neither MIT nor a CiA 402
-    TPDO without a SYNC counter carries a sequence number.)"""
-    result = emulated_run(tmp_path, "emulator.faults.late_from_s=0.5", "emulator.faults.late_s=0.0015",
-                          "safety.max_stale_cycles=1000", "safety.max_tracking_error=1.0",
-                          "safety.max_consecutive_overruns=100000")
+    """Replies held back by 2.2 ms from 0.5 s arrive after the cycle's 1.9 ms deadline and before the next
+    exchange: every cycle counts its six replies missing, and the next exchange discards them as late instead
+    of taking them for fresh feedback, so the run stops on stale feedback three cycles later. (A reply late
+    by more than a whole period cannot be told from a fresh one: neither MIT nor a CiA 402 TPDO without a
+    SYNC counter carries a sequence number.)"""
+    result = run(tmp_path, "emulator.faults.late_from_s=0.5", "emulator.faults.late_s=0.0022")
+    assert result.outcome.fault and "no feedback from joint 1 for 3 cycles" in result.outcome.reason
     counts = result.replies
-    # The loop waits out the deadline every cycle from 0.5 s on (and may overrun, hence the high
-    # overrun limit): hundreds of replies are counted missing, then discarded as late when they turn up.
-    assert counts.missing > 300 and counts.late > 50, counts
+    assert counts.missing == 18 and counts.late == 12, counts  # the third cycle's replies come after the stop
 
 
 def test_a_rate_the_bus_cannot_carry_is_refused_with_what_would_fit(tmp_path):
@@ -118,6 +143,96 @@ def test_a_rate_the_bus_cannot_carry_is_refused_with_what_would_fit(tmp_path):
     assert not list(tmp_path.glob("*.mcap"))
 
 
+def test_the_emulated_motors_disable_themselves_when_commands_stop():
+    """The emulated arm's CAN-timeout watchdog on a stepped clock: an enabled motor that hears nothing for
+    longer than watchdog_s is disabled at the first physics step past it, and says so as a fault."""
+    from hilctl.builders import load_robot, make_plant
+    from hilctl.emulator import EmulatedArm
+    from hilctl.lockstep import SteppedTime
+
+    lp = load_profile("canbus", [])
+    time_ = SteppedTime()
+    arm = EmulatedArm(make_plant(lp, load_robot(lp), 1e-3), watchdog_s=0.1, clock=time_)
+    arm.start()
+    arm.set_enabled(0, True)
+    arm.set_torque(0, 0.5)
+    time_.advance_to(0.1)
+    arm.advance_to(time_())
+    assert arm.enabled(0) and arm.watchdog_trips == 0
+    time_.advance_to(0.1015)
+    arm.advance_to(time_())
+    assert not arm.enabled(0) and arm.watchdog_trips == 1 and arm.fault(0) == "communication lost"
+    assert arm.state(0)[2] == 0.0
+
+
+# --- the emulated arm in its own process, on the wall clock ----------------------------------------------
+
+
+def test_the_emulated_arm_in_its_own_process_tracks_on_the_wall_clock(tmp_path):
+    """The form `hilctl run --emulate` uses: a child process serving socketcand on 127.0.0.1 (SocketCAN where a
+    vcan0 is up), python-can's socketcand client in the run. 2 s at 100 Hz (see WALL_CLOCK): the run
+    completes, every cycle that ran is logged once, the loop's timing is in the log and in the report, and
+    the arm follows the reference within 50 mrad (at 100 Hz with gains tuned for 400 Hz the shoulder lags
+    more than in lockstep's 400 Hz run: 21 mrad measured; tracking itself is the lockstep test's)."""
+    result = run(tmp_path, *WALL_CLOCK, duration=2.0, emulate=True)
+    assert not result.outcome.fault, result.outcome.reason
+    log = read_log(result.log_path)
+    missed = result.outcome.timing["missed"]
+    assert len(log.k) == result.outcome.cycles and 200 - missed <= len(log.k) <= 200
+    assert "emulated arm, process" in log.metadata["bus"] and log.metadata["emulator"] == "process"
+    err = np.abs(log.fields["q_des"] - log.fields["q_true"])
+    assert np.all(err.max(axis=0) < 50e-3), err.max(axis=0)
+    assert len(log.timing["lateness"]) == len(log.k) and np.all(np.isfinite(log.timing["read"]))
+    timing = analyse(log).to_json()["timing"]
+    assert timing["cycles"] == len(log.k) and timing["missed"] <= missed  # a skip after the last cycle is not logged
+    assert timing["max"] == pytest.approx(result.outcome.timing["max"])
+
+
+def test_the_emulated_arm_process_dies_with_its_parent(tmp_path):
+    """A host killed with SIGKILL leaves no emulator behind: the child gets the kernel's parent-death signal
+    (and would see its stdin close). Waits for the child's readiness line, never a fixed time."""
+    script = ("import sys, time\nfrom hilctl.profile import load_profile\n"
+              "from hilctl.emulator_process import EmulatorProcess\n"
+              "p = EmulatorProcess(load_profile('canbus', []), 'socketcand', 'can0', 6)\n"
+              "print(p.proc.pid, flush=True)\ntime.sleep(600)\n")
+    host = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    child = int(host.stdout.readline())
+    os.kill(child, 0)  # alive
+    host.kill()
+    host.wait()
+    deadline = time.monotonic() + 60  # reaped by init at once; the bound only keeps a broken test from hanging
+    while time.monotonic() < deadline:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.05)
+    os.kill(child, signal.SIGKILL)
+    pytest.fail("the emulated arm outlived its parent")
+
+
+def test_hilctl_emulate_serves_a_run_in_another_terminal(tmp_path):
+    """`hilctl emulate` (socketcand on 127.0.0.1, here on a free port) and `hilctl run --interface socketcand`
+    as two commands: the run passes the preflight, completes, and the emulator stops cleanly on Ctrl-C."""
+    emulator = subprocess.Popen([str(HILCTL), "emulate", "-p", "canbus", "--port", "0"], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, env={**os.environ, "COLUMNS": "250"})
+    try:
+        banner = emulator.stdout.readline()  # printed once the arm answers
+        assert "emulating the mit arm of profile canbus on socketcand:can0 at 127.0.0.1:" in banner, banner
+        connect = emulator.stdout.readline()
+        port = connect.rsplit("bus.port=", 1)[1].split()[0]
+        proc = subprocess.run([str(HILCTL), "run", "-p", "canbus", "--interface", "socketcand", "--yes",
+                               "--duration", "1", "--set", f"bus.port={port}", "--set", f"log.dir={tmp_path}",
+                               *[a for s in WALL_CLOCK for a in ("--set", s)]],
+                              capture_output=True, text=True, timeout=300, env={**os.environ, "COLUMNS": "250"})
+        assert proc.returncode == 0, proc.stderr
+        assert "preflight · socketcand:can0" in proc.stdout and "Traceback" not in proc.stderr
+    finally:
+        emulator.send_signal(signal.SIGINT)
+        out, err = emulator.communicate(timeout=30)
+    assert emulator.returncode == 0 and "stopped; handled" in out and "Traceback" not in err, err
+
+
 def test_an_unknown_driver_lists_the_known_ones(tmp_path):
     proc = subprocess.run([str(HILCTL), "run", "-p", "canbus", "--emulate", "--yes", "--set", "driver.name=nope",
                            "--set", f"log.dir={tmp_path}"], capture_output=True, text=True)
@@ -126,26 +241,30 @@ def test_an_unknown_driver_lists_the_known_ones(tmp_path):
 
 
 def test_ctrl_c_mid_run_disables_the_motors_and_closes_the_log(tmp_path):
-    proc = subprocess.Popen([str(HILCTL), "run", "-p", "canbus", "--emulate", "--yes", "--duration", "30",
-                             "--set", f"log.dir={tmp_path}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 30
-    while not list(tmp_path.glob("*.mcap")) and time.monotonic() < deadline:
+    """`hilctl run --emulate` interrupted once its loop runs (the log holds a chunk of cycles: the readiness
+    signal): exit 130, a complete log whose stop event says interrupted, a disable frame for every motor."""
+    proc = subprocess.Popen([str(HILCTL), "run", "-p", "canbus", "--emulate", "--yes", "--duration", "60",
+                             "--set", f"log.dir={tmp_path}", *[a for s in WALL_CLOCK for a in ("--set", s)]],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and proc.poll() is None:
+        logs = list(tmp_path.glob("*.mcap"))
+        if logs and logs[0].stat().st_size > 20_000:
+            break
         time.sleep(0.05)
-    time.sleep(1.5)
+    assert proc.poll() is None, proc.communicate()
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=10)
-    assert proc.returncode == 130 and "Traceback" not in err
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err, err
     (path,) = tmp_path.glob("*.mcap")
     log = read_log(path)
-    assert log.complete and 0 < len(log.k) < 12_000
+    assert log.complete and 0 < len(log.k) < 6000
     assert "interrupted" in next(e for e in log.events if e["kind"] == "stop")["reason"]
-    tail = frames(path)[-60:]
-    disables = {f["id"] for f in tail if f["dir"] == "tx" and bytes.fromhex(f["data"]) == DISABLE}
-    assert disables == {1, 2, 3, 4, 5, 6}
+    assert disabled_ids(path) == {1, 2, 3, 4, 5, 6}
 
 
 def test_a_real_bus_needs_a_can_capable_kernel_or_says_why(tmp_path):
-    """Off the virtual bus (here socketcan on a kernel without AF_CAN) the error is one clear line."""
+    """Off the emulated arm (here socketcan on a kernel without AF_CAN) the error is one clear line."""
     if can_interfaces_available():
         pytest.skip("this kernel has CAN: the socketcan path is covered by tests/test_vcan.py")
     proc = subprocess.run([str(HILCTL), "run", "-p", "canbus", "--yes", "--interface", "socketcan", "--channel",
@@ -154,14 +273,16 @@ def test_a_real_bus_needs_a_can_capable_kernel_or_says_why(tmp_path):
     assert not list(tmp_path.glob("*.mcap"))
 
 
-def test_a_listener_that_raises_never_kills_reception():
-    import can
+# --- the transport and the socketcand server, unit by unit -----------------------------------------------
 
+
+def test_a_listener_that_raises_never_kills_reception():
     from hilctl.plants.can import CanTransport
 
     host = can.Bus(interface="virtual", channel="listener-test", ignore_config=True)
     other = can.Bus(interface="virtual", channel="listener-test", ignore_config=True)
     transport = CanTransport(host)
+    transport.start_reader()
     try:
         def explode(msg):
             raise RuntimeError("a buggy listener")
@@ -170,12 +291,11 @@ def test_a_listener_that_raises_never_kills_reception():
         for i in range(5):
             other.send(can.Message(arbitration_id=0x100 + i, data=b"\x01", is_extended_id=False))
         got = []
-        deadline = time.monotonic() + 2
+        deadline = time.monotonic() + 30
         while len(got) < 5 and time.monotonic() < deadline:
-            try:
-                got.append(transport._rx.get(timeout=0.1).arbitration_id)
-            except Exception:  # noqa: BLE001 - queue.Empty: keep waiting until the deadline
-                pass
+            msg = transport._next(time.monotonic() + 0.1)
+            if msg is not None:
+                got.append(msg.arbitration_id)
         assert got == [0x100, 0x101, 0x102, 0x103, 0x104]
     finally:
         transport.close()
@@ -189,8 +309,6 @@ class _FlakyBus:
         self.full, self.sent = full, []
 
     def send(self, msg, timeout=None):
-        import can
-
         if self.full:
             self.full -= 1
             raise can.CanOperationError("Failed to transmit: No buffer space available [Error Code 105]")
@@ -198,18 +316,94 @@ class _FlakyBus:
 
 
 def test_a_full_transmit_queue_is_retried_with_bounded_back_off():
-    import can
-
     from hilctl.plants.can import SEND_RETRIES, BusError, CanTransport, ReplyCounts
 
-    transport = CanTransport.__new__(CanTransport)  # the send path only: no bus reader thread
+    transport = CanTransport.__new__(CanTransport)  # the send path only: no bus
     transport.sink, transport.counts = None, ReplyCounts()
     transport.bus = _FlakyBus(full=2)
     msg = can.Message(arbitration_id=1, data=b"\x00" * 8, is_extended_id=False)
     transport.send([msg])
     assert transport.bus.sent == [msg] and transport.counts.send_retries == 2
     transport.bus = _FlakyBus(full=100)
-    started = time.monotonic()
     with pytest.raises(BusError, match="retries"):
         transport.send([msg])
-    assert time.monotonic() - started < 0.1 and transport.counts.send_retries == 2 + SEND_RETRIES
+    assert transport.counts.send_retries == 2 + SEND_RETRIES  # bounded: SEND_RETRIES more, then an error
+
+
+@pytest.fixture
+def socketcand_pair():
+    """hilctl's socketcand server and python-can's own client of the protocol, connected on 127.0.0.1."""
+    import threading
+
+    from hilctl.plants.can import open_bus
+    from hilctl.socketcand import SocketcandServerBus
+
+    server = SocketcandServerBus("can0", "127.0.0.1", 0)
+    client: dict = {}
+    connecting = threading.Thread(target=lambda: client.setdefault(
+        "bus", open_bus("socketcand", "can0", 1_000_000, None, host="127.0.0.1", port=server.port)))
+    connecting.start()
+    while connecting.is_alive():  # the server answers the handshake from its recv
+        server.recv(0.01)
+    yield server, client["bus"]
+    client["bus"].shutdown()
+    server.shutdown()
+
+
+def test_socketcand_carries_frames_both_ways_with_python_cans_client(socketcand_pair):
+    """Standard and extended IDs, 0 to 8 data bytes, both directions, in order; several frames sent at once
+    (one TCP write) arrive as several frames."""
+    server, client = socketcand_pair
+    sent = [can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False),
+            can.Message(arbitration_id=0x001, data=bytes(range(8)), is_extended_id=False),
+            can.Message(arbitration_id=0x1ABCDEF0, data=b"\x00\xff\x10", is_extended_id=True)]
+    client.send_batch(sent)
+    got = [server.recv(5.0) for _ in sent]
+    key = [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in sent]
+    assert [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in got] == key
+    for msg in sent:
+        server.send(msg)
+    server.flush_tx()
+    back = [client.recv(5.0) for _ in sent]
+    assert [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in back] == key
+
+
+def test_socketcand_frames_are_written_as_the_daemon_writes_them():
+    """The daemon's raw-mode frame: `< frame ID SECONDS.USEC DATA >`, 3 or 8 upper-case hex ID digits and
+    the data as one run of upper-case hex (python-can keeps only the first byte of a spaced form)."""
+    from hilctl.socketcand import _frame_line, _parse_send
+
+    assert _frame_line(can.Message(arbitration_id=0x11, data=bytes.fromhex("1180007ff7ff1a1c"),
+                                   is_extended_id=False),
+                       1.25) == "< frame 011 1.250000 1180007FF7FF1A1C >"
+    sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
+    assert _frame_line(sync, 2.0) == "< frame 080 2.000000  >"
+    assert _frame_line(can.Message(arbitration_id=0x12345, data=b"\x01", is_extended_id=True),
+                       0.0) == "< frame 00012345 0.000000 01 >"
+    msg = _parse_send("< send 001 8 7f ff 7f f0 0 0 7 ff >"[1:-1].split())
+    assert (msg.arbitration_id, msg.is_extended_id) == (1, False)
+    assert bytes(msg.data) == bytes([0x7F, 0xFF, 0x7F, 0xF0, 0, 0, 7, 0xFF])
+    with pytest.raises(ValueError):
+        _parse_send("send 001 3 1 2".split())  # DLC 3, two bytes
+
+
+def test_the_truth_board_reads_whole_samples_only():
+    """The shared-memory ground truth: what a reader gets is one sample as written, never half of two."""
+    from hilctl.emulator_process import TruthBoard
+
+    board = TruthBoard(6)
+    reader = TruthBoard(6, os.dup(board.fd))
+    for i in range(200):
+        board.write(np.full(6, i), np.full(6, -i), np.full(6, 2 * i))
+        q, v, d = reader.read()
+        assert np.all(q == i) and np.all(v == -i) and np.all(d == 2 * i)
+    board._a[0] += 1  # a write under way (the sequence odd): the reader waits until it is even again
+
+    def finish_write():
+        board._a[1:] = 7.0
+        board._a[0] += 1
+
+    import threading
+
+    threading.Timer(0.05, finish_write).start()
+    assert np.all(reader.read()[0] == 7.0)

@@ -393,17 +393,20 @@ def test_hilctl_emulate_serves_until_interrupted(tmp_path):
     """`hilctl emulate` starts the emulated arm on the profile's driver and stops cleanly on Ctrl-C."""
     proc = subprocess.Popen([str(HILCTL), "emulate", "-p", "canbus", "--interface", "virtual", "--channel", "x"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(2.0)
+    banner = proc.stdout.readline()  # printed once the arm answers: the readiness signal
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=10)
+    out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
-    assert "emulating mit arm of profile canbus on virtual:x" in out and "stopped" in out
+    assert "emulating the mit arm of profile canbus on virtual:x" in banner and "stopped" in out
     assert "Traceback" not in err
 
 
 class _Session:
     def __init__(self, consent: bool):
         self.needs_consent, self.interface, self.channel, self.emulated = consent, "socketcan", "can0", False
+
+    def describe(self):
+        return f"{self.interface}:{self.channel}"
 
     def preflight(self):
         from hilctl.canrun import PreflightRow

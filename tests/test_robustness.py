@@ -1,9 +1,8 @@
 """Robustness: bad input, faults during a run and interruptions end cleanly, with nothing lost and nothing
 unsafe. docs/SAFETY.md's table names these tests (tests/test_safety_doc.py keeps the two in step).
 
-CAN runs use the emulated arm on python-can's in-process virtual bus, as in tests/test_can.py. That every
-motor was disabled by hilctl is read from the emulated arm itself: all joints disabled, none of them by its
-CAN-timeout watchdog (see CAN_TEST_SETTINGS).
+CAN runs use the emulated arm in lockstep, as in tests/test_can.py. That every motor was disabled by hilctl
+is read from the emulated arm itself: all joints disabled, none of them by its CAN-timeout watchdog.
 """
 
 from __future__ import annotations
@@ -34,7 +33,6 @@ MIT_DISABLE = bytes.fromhex("fffffffffffffffd")
 N = 6
 CAN_PROFILES = ["canbus", "canbus-cia402"]
 STALE = r"no feedback from joint"
-LATE = rf"{STALE}|consecutive cycles missed their deadline"
 MODELS = Path(__file__).parents[1] / "hilctl" / "models"
 
 
@@ -81,20 +79,23 @@ def one_error_line(proc: subprocess.CompletedProcess) -> str:
     return lines[0]
 
 
-# The emulated arm shares the run's process (and its GIL) with the loop. At the profiles' 400 Hz and 3 stale
-# cycles, a loaded two-core machine now and then keeps it from answering for 7.5 ms: a genuine stale-feedback
-# fault, but one that would end a test before its injected fault. These tests run at 100 Hz and allow 10
-# stale cycles (100 ms); the reply timeout follows the period (the profiles' 1.9 ms is tuned for 400 Hz).
-# test_can.py's silent-joint test covers the shipped 3-cycle limit. The emulated motors' own CAN-timeout
-# watchdog (0.1 s in the profiles) is out of the way (10 s): a motor disabled at the end then shows that
-# hilctl's stop sequence disabled it, not the watchdog.
-CAN_TEST_SETTINGS = ["rate_hz=100", "bus.reply_timeout_s=null", "safety.max_stale_cycles=10",
-                     "emulator.watchdog_s=10"]
-
-
+# CAN runs here are in lockstep (hilctl.lockstep): the emulated arm answers inside the exchange on a stepped
+# clock, so an injected fault is the only thing that can stop a run, at the profiles' own 400 Hz and 3 stale
+# cycles, on any machine. The emulated motors' own CAN-timeout watchdog (0.1 s in the profiles) is out of the
+# way (10 s): a motor disabled at the end then shows that hilctl's stop sequence disabled it. (It would trip
+# otherwise where a joint's replies stop: the MIT stop sequence waits the driver's 0.25 s reply timeout for
+# the zero-torque replies before it sends the disable frames.)
 def emulated(tmp_path: Path, profile: str, *overrides: str, duration: float = 1.5) -> Experiment:
-    lp = load_profile(profile, [f"log.dir={tmp_path}", f"duration_s={duration}", *CAN_TEST_SETTINGS, *overrides])
-    return Experiment(lp, "e-e-nftsmc", emulate=True)
+    lp = load_profile(profile, [f"log.dir={tmp_path}", f"duration_s={duration}", "emulator.watchdog_s=10",
+                                *overrides])
+    return Experiment(lp, "e-e-nftsmc", emulate="lockstep")
+
+
+# The CLI's runs (`--emulate`: the arm in its own process, on the wall clock) at 100 Hz with replies awaited
+# for 4.1 ms and 10 stale cycles: a slow or busy machine delays replies by milliseconds (tests/test_can.py's
+# WALL_CLOCK), which must not stop a run before the signal these tests send.
+CAN_RUN = ["-p", "canbus", "--emulate", "--yes", "--set", "rate_hz=100", "--set", "bus.reply_timeout_s=null",
+           "--set", "safety.max_stale_cycles=10"]
 
 
 def assert_stopped_safely(exp: Experiment, result, reason: str) -> None:
@@ -139,7 +140,6 @@ def inverted_urdf(tmp_path: Path) -> Path:
 # --- 1. bad input: one line naming what and where, exit 2, no traceback, no log --------------------------
 
 CAN = ["-p", "canbus", "--emulate", "--yes"]
-CAN_RUN = [*CAN, *(arg for key in CAN_TEST_SETTINGS for arg in ("--set", key))]
 BAD_INPUT = {
     # id: (arguments, texts the error line must contain); TMP is replaced by the test's folder
     "wrong-type": (["--set", "rate_hz=fast"], ["--set rate_hz=fast", "valid number"]),
@@ -259,14 +259,13 @@ def test_a_dead_emulated_arm_stops_the_run_safely(tmp_path, profile):
 
 @pytest.mark.parametrize("profile", CAN_PROFILES)
 def test_a_burst_of_late_replies_stops_the_run_safely(tmp_path, profile):
-    """From 0.5 s every reply comes 6 ms late: past the 4.1 ms reply deadline, inside the 10 ms period. Each
+    """From 0.5 s every reply comes 2.2 ms late: past the 1.9 ms reply deadline, inside the 2.5 ms period. Each
     cycle waits out its deadline and counts the replies missing; the next exchange discards them as late
-    instead of taking them for fresh feedback, and the run stops on stale feedback (at 400 Hz the waiting
-    may first cost max_consecutive_overruns deadlines: that stops it too)."""
-    exp = emulated(tmp_path, profile, "emulator.faults.late_from_s=0.5", "emulator.faults.late_s=0.006")
+    instead of taking them for fresh feedback, and the run stops on stale feedback."""
+    exp = emulated(tmp_path, profile, "emulator.faults.late_from_s=0.5", "emulator.faults.late_s=0.0022")
     result = exp.run()
-    assert_stopped_safely(exp, result, LATE)
-    assert result.replies.missing >= 10  # (replies later still, past the next exchange, are not counted late)
+    assert_stopped_safely(exp, result, STALE)
+    assert result.replies.missing >= 10
 
 
 def nan_from_cycle(monkeypatch, exp: Experiment, k_bad: int, joint: int) -> None:
@@ -365,14 +364,18 @@ def test_a_log_file_that_cannot_grow_stops_the_run_with_the_reason_on_screen(tmp
 
 
 class _AlwaysLate:
-    """The run's real-time clock, reporting every cycle as past its deadline (a machine far too slow)."""
+    """A real-time clock (to the loop) that reports every cycle as past its deadline (a machine far too
+    slow), stepping the lockstep run's time underneath."""
+
+    realtime, lateness, missed, missed_now = True, 0.0, 0, 0
 
     def __init__(self, clock):
         self._clock = clock
+        self.overran = False
 
     def wait_next(self) -> None:
         self._clock.wait_next()
-        self._clock.overran = True
+        self.overran = True
 
     def __getattr__(self, name):
         return getattr(self._clock, name)

@@ -9,6 +9,7 @@ many cycles without fresh feedback make a fault.
 from __future__ import annotations
 
 import errno
+import logging
 import queue
 import socket
 import time
@@ -20,6 +21,7 @@ import numpy as np
 
 from hilctl.driver import DecodeError, Driver, JointState
 from hilctl.errors import HilctlError
+from hilctl.lockstep import LockstepBus
 
 FrameSink = Callable[[float, str, can.Message], None]  # (t, "tx"/"rx", frame)
 
@@ -54,12 +56,23 @@ class ReplyCounts:
         return (self.expected - self.missing) / self.expected if self.expected else 1.0
 
 
-def open_bus(interface: str, channel: str, bitrate: int, filters: list[dict] | None = None) -> can.BusABC:
-    kwargs = {"interface": interface, "channel": channel, "can_filters": filters, "ignore_config": True}
+def open_bus(interface: str, channel: str, bitrate: int, filters: list[dict] | None = None,
+             **options) -> can.BusABC:
+    """A python-can bus; `options` are the interface's own (socketcand: host, port)."""
+    kwargs = {"interface": interface, "channel": channel, "can_filters": filters, "ignore_config": True, **options}
+    if interface == "socketcand":
+        kwargs["tcp_tune"] = True  # TCP_NODELAY: a frame is sent at once, not batched by Nagle
+        logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)  # a warning per connect retry
     if interface not in ("socketcan", "virtual"):  # socketcan's bitrate is set with `ip link`
         kwargs["bitrate"] = bitrate
     try:
-        bus = can.Bus(**kwargs)
+        if interface == "socketcand":
+            from hilctl.socketcand import SocketcandClientBus
+
+            del kwargs["interface"], kwargs["ignore_config"]
+            bus = SocketcandClientBus(**kwargs)
+        else:
+            bus = can.Bus(**kwargs)
     except (OSError, can.CanError, ValueError, ImportError) as exc:
         hint = ""
         if isinstance(exc, OSError) and exc.errno == errno.EAFNOSUPPORT:
@@ -83,30 +96,78 @@ def _enlarge_receive_buffer(sock: socket.socket) -> None:
 
 
 class CanTransport:
-    """python-can I/O for one bus: a reader thread (Notifier) feeding a queue, sends with bounded
-    back-off, and the batched collect the loop and the drivers use."""
+    """python-can I/O for one bus: sends with bounded back-off, and the batched collect the loop and the
+    drivers use.
 
-    def __init__(self, bus: can.BusABC, sink: FrameSink | None = None, t0: float | None = None):
+    Who reads the bus: the loop's own thread, inside collect (no reader thread: a reply is taken as soon
+    as it arrives, without a hand-over between threads that share one GIL); once a canopen network is on
+    the bus, a reader thread (python-can's Notifier) that feeds both it and a queue; in lockstep, the
+    emulated arm itself, inside send() and the waits (hilctl.lockstep)."""
+
+    def __init__(self, bus: can.BusABC, sink: FrameSink | None = None):
         self.bus, self.sink = bus, sink
-        self.t0 = time.monotonic() if t0 is None else t0
         self.counts = ReplyCounts()
         self._rx: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
         self._network = None
-        self._listeners = [self._on_frame]
-        self.notifier = can.Notifier(bus, [_SafeListener(self._listeners)], timeout=0.05)
+        self._listeners = [self._rx.put]
+        self._listener = _SafeListener(self._listeners)
+        self.notifier: can.Notifier | None = None
+        self._lockstep = isinstance(bus, LockstepBus)
+        if self._lockstep:
+            self.clock = bus.time
+            bus.listener = self._listener
+        else:
+            self.clock = time.monotonic
+        self.t0 = self.clock()
         self._closed = False
 
-    def _on_frame(self, msg: can.Message) -> None:
-        self._rx.put(msg)
-
     def now(self) -> float:
-        return time.monotonic() - self.t0
+        return self.clock() - self.t0
+
+    def start_reader(self) -> None:
+        """From now on a reader thread takes every frame, for the queue and any other listener."""
+        if self.notifier is None and not self._lockstep:
+            self.notifier = can.Notifier(self.bus, [self._listener], timeout=0.05)
 
     def reader_threads(self) -> tuple[int, ...]:
-        """Native ids of the threads that read the bus (for real-time priority)."""
-        return tuple(t.native_id for t in getattr(self.notifier, "_readers", []) if hasattr(t, "native_id"))
+        """Native ids of the threads that read the bus besides the loop's (for real-time priority)."""
+        readers = getattr(self.notifier, "_readers", [])
+        return tuple(t.native_id for t in readers if getattr(t, "native_id", None))
+
+    def _next(self, deadline: float) -> can.Message | None:
+        """The next received frame: one already there, else the first to arrive by `deadline` (of
+        self.clock), else None."""
+        if self._lockstep or self.notifier is not None:
+            try:
+                return self._rx.get_nowait()
+            except queue.Empty:
+                pass
+            if self._lockstep:
+                self.bus.wait(deadline)
+                return None if self._rx.empty() else self._rx.get_nowait()
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            try:
+                return self._rx.get(timeout=remaining)
+            except queue.Empty:
+                return None
+        try:
+            return self.bus.recv(timeout=max(0.0, deadline - time.monotonic()))
+        except can.CanError as exc:
+            raise BusError(f"CAN receive failed: {exc}") from None
 
     def send(self, frames: list[can.Message]) -> None:
+        send_batch = getattr(self.bus, "send_batch", None)
+        if send_batch is not None and len(frames) > 1:
+            try:
+                send_batch(frames)
+            except (OSError, can.CanError) as exc:
+                raise BusError(f"CAN send failed: {exc}") from None
+            if self.sink is not None:
+                for msg in frames:
+                    self.sink(self.now(), "tx", msg)
+            return
         for msg in frames:
             for attempt in range(SEND_RETRIES + 1):
                 try:
@@ -135,16 +196,12 @@ class CanTransport:
 
     def collect(self, driver: Driver, expected: int, timeout_s: float) -> dict[int, JointState]:
         """Replies until `expected` joints have answered or the deadline passes (whichever first)."""
-        deadline = time.monotonic() + timeout_s
+        deadline = self.clock() + timeout_s
         states: dict[int, JointState] = {}
         counts = self.counts
         while len(states) < expected:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                break
-            try:
-                msg = self._rx.get(timeout=remaining)
-            except queue.Empty:
+            msg = self._next(deadline)
+            if msg is None:
                 break
             decoded = self._take(msg, driver)
             if decoded is None:
@@ -162,12 +219,9 @@ class CanTransport:
         """Drop what arrived after the last collect's deadline: replies to an earlier command must never
         pass for replies to the next one. Returns how many of them were this arm's replies."""
         stale = 0
-        while True:
-            try:
-                msg = self._rx.get_nowait()
-            except queue.Empty:
-                return stale
+        while (msg := self._next(self.clock())) is not None:
             stale += self._take(msg, driver) is not None
+        return stale
 
     def canopen_network(self):
         """A canopen Network on this bus, sharing this transport's reader thread (one Notifier per bus)."""
@@ -175,8 +229,9 @@ class CanTransport:
             import canopen
 
             network = canopen.Network(self.bus)
-            network.notifier = self.notifier
             self._listeners.extend(network.listeners)
+            self.start_reader()
+            network.notifier = self.notifier
             self._network = network
         return self._network
 
@@ -184,7 +239,8 @@ class CanTransport:
         if self._closed:
             return
         self._closed = True
-        self.notifier.stop(timeout=1.0)
+        if self.notifier is not None:
+            self.notifier.stop(timeout=1.0)
         self.bus.shutdown()
 
 
@@ -246,7 +302,7 @@ class CanPlant:
         states = self.driver.bring_up(self.transport)
         self._absorb(states)
         self.transport.discard_stale(self.driver)
-        self.transport.t0 = time.monotonic()  # /can/frames on the same time base as the cycles
+        self.transport.t0 = self.transport.clock()  # /can/frames on the same time base as the cycles
         return self.q.copy()
 
     def exchange(self, tau: np.ndarray) -> np.ndarray:

@@ -1,0 +1,186 @@
+"""The emulated arm in a process of its own (`--emulate`), reached over a real python-can interface.
+
+In the host's interpreter the arm would share one GIL with the loop, its bus reader and the log writer,
+and every reply would wait for the loop's thread (measured on a slower machine: ≈ 2 ms, more than the
+reply deadline). In a child process it answers at once. The two talk over SocketCAN where a vcan0 is
+up, else over socketcand on 127.0.0.1 (hilctl.socketcand; python-can's `socketcand` client on the
+host): both stay on this machine.
+
+    parent → child   stdin: one JSON line (the resolved profile, the bus), then nothing; EOF = the
+                     parent is gone, and the child exits (also on Linux's parent-death signal)
+    child → parent   stdout: one JSON line once the arm answers ({"ready": …, "port": …}, or {"error": …})
+    ground truth     (q, q̇, d) of the arm in a shared memory block under a sequence lock, for the log
+"""
+
+from __future__ import annotations
+
+import json
+import mmap
+import os
+import select
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import numpy as np
+
+from hilctl.errors import HilctlError
+
+READY_TIMEOUT_S = 300.0  # the child imports NumPy, Pinocchio, python-can and loads (or compiles) kernels
+
+
+class TruthBoard:
+    """The emulated arm's ground truth (q, q̇, d), written by the child, read by the host, in a shared
+    memory block: [sequence, q, q̇, d]. The writer makes the sequence odd while it writes; a reader
+    retries until it reads the same even sequence before and after its copy (a sequence lock)."""
+
+    def __init__(self, n: int, fd: int | None = None):
+        self.n = n
+        size = 8 * (1 + 3 * n)
+        if fd is None:
+            self._file = tempfile.TemporaryFile()
+            self._file.truncate(size)
+            fd = self._file.fileno()
+        self.fd = fd
+        self._mm = mmap.mmap(fd, size)
+        self._a = np.frombuffer(self._mm, dtype=np.float64)
+
+    def write(self, q: np.ndarray, v: np.ndarray, d: np.ndarray) -> None:
+        a, n = self._a, self.n
+        a[0] += 1
+        a[1:1 + n], a[1 + n:1 + 2 * n], a[1 + 2 * n:] = q, v, d
+        a[0] += 1
+
+    def read(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        a, n = self._a, self.n
+        while True:
+            seq = a[0]
+            if seq % 2 == 0:
+                copy = a[1:].copy()
+                if a[0] == seq:
+                    return copy[:n], copy[n:2 * n], copy[2 * n:]
+
+
+class EmulatorProcess:
+    """Starts the emulated arm of a profile as a child process and waits until it answers."""
+
+    def __init__(self, lp, interface: str, channel: str, n: int):
+        self.truth = TruthBoard(n)
+        self._stderr = tempfile.TemporaryFile()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "hilctl.emulator_process", str(self.truth.fd)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._stderr, pass_fds=(self.truth.fd,),
+            start_new_session=True,  # a Ctrl-C at the terminal is the host's to handle: it disables first
+        )
+        try:
+            request = {"profile": json.loads(lp.model_dump_json()), "interface": interface, "channel": channel}
+            self.proc.stdin.write(json.dumps(request).encode() + b"\n")
+            self.proc.stdin.flush()
+            ready = self._ready()
+        except BaseException:
+            self.close()
+            raise
+        self.interface, self.channel = ready["interface"], ready["channel"]
+        self.host, self.port = ready.get("host"), ready.get("port")
+
+    def _ready(self) -> dict:
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        out = self.proc.stdout
+        while time.monotonic() < deadline:
+            readable, _, _ = select.select([out], [], [], min(0.5, deadline - time.monotonic()))
+            if readable:
+                line = out.readline()
+                if not line:
+                    break  # the child is gone
+                reply = json.loads(line)
+                if "error" in reply:
+                    raise HilctlError(f"emulated arm: {reply['error']}")
+                return reply
+            if self.proc.poll() is not None:
+                break
+        if self.proc.poll() is None:
+            raise HilctlError(f"emulated arm: not ready after {READY_TIMEOUT_S:.0f} s")
+        self._stderr.seek(0)
+        tail = self._stderr.read().decode(errors="replace").strip().splitlines()[-1:] or ["no message"]
+        raise HilctlError(f"emulated arm: the process exited with status {self.proc.returncode} ({tail[0]})")
+
+    def describe(self) -> str:
+        where = f" at {self.host}:{self.port}" if self.port else ""
+        return f"{self.interface}:{self.channel}{where} (emulated arm, process {self.proc.pid})"
+
+    def close(self) -> None:
+        """EOF on its stdin tells the child to stop; it is killed if it does not within 2 s."""
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self.proc.wait(timeout=2.0)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        self.proc.stdout.close()
+        self._stderr.close()
+
+
+def _die_with_parent() -> None:
+    """Linux: the kernel sends SIGKILL to this process when its parent dies, whatever kills it."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass  # elsewhere the stdin EOF does it
+
+
+def _child(truth_fd: int) -> int:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _die_with_parent()
+    if os.getppid() == 1:
+        return 0  # the parent died before the signal was armed
+    request = json.loads(sys.stdin.readline() or "{}")
+
+    def answer(reply: dict) -> None:
+        sys.stdout.write(json.dumps(reply) + "\n")
+        sys.stdout.flush()
+
+    from hilctl.canrun import ServedArm
+    from hilctl.clock import tune_for_realtime
+    from hilctl.emulator import serve
+    from hilctl.profile import LoadedProfile
+
+    try:
+        lp = LoadedProfile.model_validate(request["profile"])
+        served = ServedArm(lp, request["interface"], request["channel"], host="127.0.0.1", port=0)
+    except HilctlError as exc:
+        answer({"error": str(exc)})
+        return 2
+    board = TruthBoard(served.robot.n, truth_fd)
+    served.arm.on_step = lambda arm: board.write(*arm.truth())
+    served.arm.on_step(served.arm)
+    stop = threading.Event()
+
+    def watch_parent() -> None:
+        sys.stdin.buffer.read()  # returns at EOF: the parent closed the pipe, or died
+        stop.set()
+
+    threading.Thread(target=watch_parent, daemon=True).start()
+    # The arm stands in for motors with controllers of their own: it must not wait behind the host's
+    # real-time loop for a core. It sleeps between frames and physics steps, so it cannot starve others.
+    tune_for_realtime(lp.profile.realtime.priority, None)
+    served.arm.start()
+    answer({"ready": True, "interface": served.interface, "channel": served.channel,
+            "host": served.host, "port": served.port})
+    try:
+        serve(served.server, served.bus, stop)
+    finally:
+        served.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_child(int(sys.argv[1])))
