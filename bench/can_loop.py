@@ -1,10 +1,11 @@
-"""The CAN loop against the emulated arm on python-can's virtual bus, at the canbus profile's rate.
+"""The CAN loop against the emulated arm, at a CAN profile's rate.
 
-    python bench/can_loop.py [--profile canbus] [--seconds 60] [--switch-interval-us 100]
+    python bench/can_loop.py [--profile canbus] [--seconds 60] [--emulator process|thread] [--set KEY=VALUE]
 
-Runs `hilctl run --profile canbus --emulate` in-process (host loop, emulated arm, both bus readers,
-one interpreter) and prints the run's lateness figures, missed periods and reply success rate, and
-the median compute time of a cycle (observer + controller + shaping) from the log's /hil/timing.
+Runs what `hilctl run --profile canbus --emulate` runs: the host loop here, the emulated arm in a process of
+its own (`--emulator thread`: in this one, on python-can's virtual bus), and prints the run's lateness
+figures, missed periods and reply success rate, the exchange and compute times of a cycle (observer +
+controller + shaping) from the log's /hil/timing, and the first 20 cycles against the steady state.
 """
 
 from __future__ import annotations
@@ -44,6 +45,11 @@ def main() -> None:
         print(f"  exchange  p50 {np.median(log.timing['read']) * us:.0f} µs  p99 "
               f"{np.percentile(log.timing['read'], 99) * us:.0f} µs;  compute p50 {np.median(compute) * us:.0f} µs "
               f"p99 {np.percentile(compute, 99) * us:.0f} µs")
+        # A first cycle as fast as the thousandth: the first 20 cycles against the steady state's p99.
+        cycle = log.timing["read"] + compute + log.timing["write"]
+        steady = np.percentile(cycle[20:], 99) if cycle.size > 40 else float("nan")
+        print(f"  first 20  cycle max {cycle[:20].max() * us:.0f} µs, lateness max "
+              f"{log.timing['lateness'][:20].max() * us:.0f} µs;  steady-state cycle p99 {steady * us:.0f} µs")
         c = result.replies
         print(f"  replies   {c.success_rate:.3%} of {c.expected} ({c.missing} missing, {c.late} late)")
         for note in result.notes:

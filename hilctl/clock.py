@@ -28,10 +28,11 @@ class RealTimeClock:
 
     realtime = True
 
-    def __init__(self, dt: float, spin_s: float = 200e-6):
+    def __init__(self, dt: float, spin_s: float = 200e-6, time_source=None):
+        """time_source: what has perf_counter() and sleep() (the time module; a fake one in tests)."""
         import time
 
-        self._time = time
+        self._time = time if time_source is None else time_source
         self.dt, self.spin_s = dt, spin_s
         self.k = 0
         self.missed = 0  # periods skipped over the run
@@ -56,7 +57,7 @@ class RealTimeClock:
         self.missed_now = 0
         self.overran = now > target  # the cycle did not finish before the next deadline
         if now > target + dt:  # a whole period or more lost: skip to the next deadline still ahead
-            skip = int((now - target) / dt)
+            skip = int((now - self.t0) / dt) + 1 - self.k
             self.k += skip
             self.missed += skip
             self.missed_now = skip

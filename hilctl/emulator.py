@@ -128,6 +128,11 @@ class EmulatedArm:
         """The clock time at which the physics is next due."""
         return self._t0 + (self._steps + 1) * self.plant.dt
 
+    def joint_reply_faults(self) -> bool:
+        """Whether any injected fault acts on the replies of particular joints."""
+        f = self.faults
+        return bool(f.silent or f.malformed or f.wrong_id)
+
     def silent(self, joint: int) -> bool:
         dead = self.faults.die_at_s is not None and self.now() >= self.faults.die_at_s
         return dead or self._from(self.faults.silent, joint)
@@ -245,8 +250,7 @@ class EmulatorServer:
             self.errors += 1
 
     def send(self, msg: can.Message) -> None:
-        f = self.arm.faults
-        if f.silent or f.malformed or f.wrong_id:  # which joint a reply is of matters only to these
+        if self.arm.joint_reply_faults():  # which joint a reply is of matters only to these
             joint = self._joint_of(msg)
             if self.arm.silent(-1 if joint is None else joint):
                 return

@@ -75,6 +75,8 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
         while (k := clock.k) < parts.n_cycles:
             t = clock.now()
             t_read = perf()
+            if realtime:
+                sup.check_gap(clock.missed_now, clock.lateness, clock.dt)
             if k:
                 y = plant.exchange(tau)
                 sup.check_plant(plant)  # before the observer takes a stale or faulted reading

@@ -70,13 +70,22 @@ class Supervisor:
 
     def __init__(self, q_min, q_max, v_max, position_margin: float, velocity_margin: float,
                  max_tracking_error: float | None, max_stale_cycles: int = 3,
-                 max_consecutive_overruns: int = 10):
+                 max_consecutive_overruns: int = 10, max_missed_periods: int = 5):
         self.q_lo = np.asarray(q_min, float) - position_margin
         self.q_hi = np.asarray(q_max, float) + position_margin
         self.v_hi = np.asarray(v_max, float) + velocity_margin
         self.max_error = max_tracking_error
         self.max_stale_cycles = max_stale_cycles
         self.max_consecutive_overruns = max_consecutive_overruns
+        self.max_missed_periods = max_missed_periods
+
+    def check_gap(self, missed: int, lateness: float, dt: float) -> None:
+        """A cycle that starts more than max_missed_periods periods after its deadline — periods skipped, or
+        a wake-up that late (a stopped process, a frozen machine) — is a fault before anything is sent: the
+        last command, the estimates and the reference are all stale."""
+        gap = missed * dt + lateness
+        if gap > self.max_missed_periods * dt:
+            raise SafetyFault(f"the loop stalled: {gap * 1e3:.0f} ms ({gap / dt:.0f} periods) without a cycle")
 
     def check_plant(self, plant) -> None:
         """Feedback health of a plant on a bus: a motor's fault flag, or a joint silent for too long."""

@@ -285,9 +285,24 @@ class FakeArm:
         if j not in self.sticky:
             self.faults.pop(j, None)
 
-    # what hilctl.emulator.EmulatorServer asks of its arm besides the protocol
+    # what hilctl.emulator's server and serving loop ask of their arm besides the protocol
+    def joint_reply_faults(self):
+        return False
+
     def silent(self, j):
         return False
+
+    def clock(self):
+        return time.monotonic()
+
+    def start(self):
+        pass
+
+    def next_step_at(self):
+        return self.clock() + 0.01
+
+    def advance_to(self, now, max_steps=None):
+        pass
 
     def reply_delay(self):
         return 0.0
@@ -656,7 +671,8 @@ def test_with_the_real_transport_and_emulator(rigs):
     server_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     server = transport = None
     try:
-        server = emulator.EmulatorServer(server_bus, device, arm, cia402.DRIVER(p, N))
+        server = emulator.ServedThread(emulator.EmulatorServer(device, arm, cia402.DRIVER(p, N), server_bus.send,
+                                                               server_bus), server_bus)
         transport = plants_can.CanTransport(plants_can.open_bus("virtual", channel, 1_000_000, host.reply_filters()))
         states = host.bring_up(transport)
         assert [device.state(j) for j in range(N)] == [OPERATION_ENABLED] * N and len(states) == N
@@ -670,7 +686,7 @@ def test_with_the_real_transport_and_emulator(rigs):
         host.shut_down(transport)
         sdo_barrier(transport.canopen_network(), NODES[0])
         assert all(device.state(j) in (READY, SWITCH_ON_DISABLED) for j in range(N))
-        assert server.errors == 0
+        assert server.server.errors == 0
     finally:
         device.detach()
         if transport is not None:
