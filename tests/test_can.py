@@ -188,6 +188,17 @@ def test_the_emulated_arm_in_its_own_process_tracks_on_the_wall_clock(tmp_path):
     assert timing["max"] == pytest.approx(result.outcome.timing["max"])
 
 
+def test_the_emulated_arm_on_python_cans_virtual_bus_in_this_process(tmp_path):
+    """`--emulate --interface virtual`: the arm on a thread of the run's own process (for tests that want no
+    second process; it shares the loop's interpreter, so only at a rate like WALL_CLOCK's)."""
+    lp = load_profile("canbus", [f"log.dir={tmp_path}", "duration_s=1.0", *WALL_CLOCK])
+    result = Experiment(lp, "e-e-nftsmc", emulate=True, interface="virtual").run()
+    assert not result.outcome.fault, result.outcome.reason
+    log = read_log(result.log_path)
+    assert log.metadata["emulator"] == "thread" and "in this process" in log.metadata["bus"]
+    assert disabled_ids(result.log_path) == {1, 2, 3, 4, 5, 6}
+
+
 def test_the_emulated_arm_process_dies_with_its_parent(tmp_path):
     """A host killed with SIGKILL leaves no emulator behind: the child gets the kernel's parent-death signal
     (and would see its stdin close). Waits for the child's readiness line, never a fixed time."""

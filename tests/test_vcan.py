@@ -6,16 +6,17 @@ These run where vcan0 is up (a kernel with CAN: `pytest -m vcan`), and skip else
 QEMU VM booted with Debian's kernel, which has vcan (it sets HILCTL_REQUIRE_VCAN, so that nothing skips
 there unnoticed).
 
-Nothing here judges real-time performance. Inside the VM (software emulation), Python runs about 14×
-slower than on the host, so every run uses a loop the emulated machine sustains: 10 Hz instead of the
-profile's 400 Hz, the replies awaited for 80 % of the period, and a sliding surface and reaching gain
-for that rate (p3 = 0.3 s, k = 2; with the profiles' 400 Hz gains, p3 = 0.1 s and k = 5, a 10 Hz CiA
-402 run faults and an MIT run errs by up to 0.1 rad).
-The emulated arm integrates at 100 Hz (it could not keep 1 kHz there), its motors' CAN timeout is 0.5 s
-(more than a 100 ms period), and it starts hanging down, in its stable equilibrium: a cold first cycle
-in the VM comes a few hundred ms late, and an arm held out against gravity would sag past the
-supervision's 0.2 rad before the loop caught it. Tracking at the profile's own rate is asserted on the
-host, over python-can's virtual bus (tests/test_can.py).
+Nothing here judges real-time performance. Inside the VM (software emulation) Python runs about 14×
+slower than on the host, and the host itself may be slow or busy, so every run uses a loop this machine
+sustains, derived from its speed when the module loads (GUEST_CYCLE_S, the time one reference cycle of
+Python work takes here): the period is 60 such cycles, at most 10 Hz (the rate the development VM ran at
+with a wide margin) and at least 1 Hz; the replies are awaited for 80 % of the period, the motors' CAN
+timeout is 5 periods, and the sliding surface and reaching gain follow the period (p3 = 3·dt, k = 0.2/dt:
+0.3 s and 2 at 10 Hz; with the profiles' 400 Hz gains, p3 = 0.1 s and k = 5, a 10 Hz CiA 402 run faults
+and an MIT run errs by up to 0.1 rad). The emulated arm integrates at 100 Hz (it could not keep 1 kHz
+there) and starts hanging down, in its stable equilibrium: a cold first cycle in the VM comes a few
+hundred ms late, and an arm held out against gravity would sag past the supervision's 0.2 rad before the
+loop caught it. Tracking at the profile's own rate is asserted on the host (tests/test_can.py).
 """
 
 from __future__ import annotations
@@ -49,9 +50,50 @@ VCAN = "vcan0"
 RUNNER = "tests/vm/run-vcan-tests"
 REQUIRED = bool(os.environ.get("HILCTL_REQUIRE_VCAN"))
 
-RATE_HZ = 10
-SLOW_LOOP = (f"rate_hz={RATE_HZ}", "bus.reply_timeout_s=0.08", "controller.surface.p3=0.3", "controller.reaching.k=2")
-SLOW_ARM = ("emulator.physics_rate_hz=100", "emulator.watchdog_s=0.5", "plant.q0=[0, 1.5708, 0, -1.5708, 0, 0]")
+
+
+def reference_cycle_s() -> float:
+    """Median time of one reference cycle of the Python work a CAN cycle does on both sides: six MIT
+    commands encoded and answered by the emulated motors, the six replies decoded."""
+    from hilctl.builders import load_robot
+
+    lp = load_profile("canbus")
+    info = drivers.load("mit")
+    host, device = info.driver(dict(lp.profile.driver.params), 6), info.device(dict(lp.profile.driver.params), 6)
+
+    class Arm:  # what the emulated motors ask of the arm, at no cost
+        def state(self, j):
+            return 0.1, 0.0, 0.0
+
+        def set_torque(self, j, tau):
+            pass
+
+        set_enabled = set_torque
+
+        def enabled(self, j):
+            return True
+
+        def fault(self, j):
+            return None
+
+    load_robot(lp)  # imports and caches out of the way
+    arm, tau, times = Arm(), np.zeros(6), []
+    for _ in range(40):
+        started = time.perf_counter()
+        for frame in host.cycle(tau).frames:
+            for reply in device.handle(frame, arm):
+                host.decode(reply)
+        times.append(time.perf_counter() - started)
+    return float(np.median(times))
+
+
+GUEST_CYCLE_S = reference_cycle_s()
+RATE_HZ = min(10.0, max(1.0, round(1.0 / (60 * GUEST_CYCLE_S), 1)))
+DT = 1.0 / RATE_HZ
+SLOW_LOOP = (f"rate_hz={RATE_HZ}", f"bus.reply_timeout_s={0.8 * DT:.4f}", f"controller.surface.p3={3 * DT:.4f}",
+             f"controller.reaching.k={0.2 / DT:.4f}")
+SLOW_ARM = ("emulator.physics_rate_hz=100", f"emulator.watchdog_s={5 * DT:.4f}",
+            "plant.q0=[0, 1.5708, 0, -1.5708, 0, 0]")
 BLEND_S = 2.0  # the profiles' trajectory.blend_s: from the measured pose into the reference
 DISABLE = bytes.fromhex("fffffffffffffffd")
 CW_SHUTDOWN, NMT_PRE_OPERATIONAL = 0x06, 0x80

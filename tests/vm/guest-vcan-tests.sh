@@ -14,5 +14,5 @@ echo "vcan-vm guest: $(uname -r), $(nproc) CPUs, vcan0 up"
 export PYTHONDONTWRITEBYTECODE=1 HILCTL_REQUIRE_VCAN=1
 # The kernels the host compiled for a generic CPU (run-vcan-tests), so no process here compiles them.
 export NUMBA_CACHE_DIR="$results/numba-cache" NUMBA_CPU_NAME=generic
-exec "$venv/bin/python" -m pytest -m vcan -p no:cacheprovider -rfEs \
+exec "$venv/bin/python" -m pytest tests/test_vcan.py -m vcan -p no:cacheprovider -rfEs \
   --basetemp "$results/tmp" --junitxml "$results/junit.xml" "$@"

@@ -1,0 +1,12 @@
+"""Shared pytest hooks."""
+
+from __future__ import annotations
+
+
+def pytest_report_header(config) -> str | None:
+    """The vcan suite's rates follow the machine it runs on (tests/test_vcan.py): say which."""
+    if "vcan" not in (config.getoption("markexpr") or ""):
+        return None
+    from test_vcan import GUEST_CYCLE_S, RATE_HZ
+
+    return f"vcan: a reference cycle takes {GUEST_CYCLE_S * 1e3:.2f} ms here, so the runs loop at {RATE_HZ:g} Hz"
