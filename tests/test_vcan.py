@@ -9,14 +9,16 @@ there unnoticed).
 Nothing here judges real-time performance. Inside the VM (software emulation) Python runs about 14×
 slower than on the host, and the host itself may be slow or busy, so every run uses a loop this machine
 sustains, derived from its speed when the module loads (GUEST_CYCLE_S, the time one reference cycle of
-Python work takes here): the period is 60 such cycles, at most 10 Hz (the rate the development VM ran at
-with a wide margin) and at least 1 Hz; the replies are awaited for 80 % of the period, the motors' CAN
-timeout is 5 periods, and the sliding surface and reaching gain follow the period (p3 = 3·dt, k = 0.2/dt:
-0.3 s and 2 at 10 Hz; with the profiles' 400 Hz gains, p3 = 0.1 s and k = 5, a 10 Hz CiA 402 run faults
-and an MIT run errs by up to 0.1 rad). The emulated arm integrates at 100 Hz (it could not keep 1 kHz
-there) and starts hanging down, in its stable equilibrium: a cold first cycle in the VM comes a few
-hundred ms late, and an arm held out against gravity would sag past the supervision's 0.2 rad before the
-loop caught it. Tracking at the profile's own rate is asserted on the host (tests/test_can.py).
+Python work takes here): the period is 38 such cycles, at most 10 Hz, at least 1 Hz (the VM on the
+development machine: 2.6 ms, so 10 Hz, where 10 Hz held with a wide margin; 19× the host's 0.14 ms); the
+replies are awaited for 80 % of the period, the motors' CAN timeout is 5 periods, and the sliding surface
+and reaching gain follow the period (p3 = 3·dt, k = 0.2/dt: 0.3 s and 2 at 10 Hz; with the profiles'
+400 Hz gains, p3 = 0.1 s and k = 5, a 10 Hz CiA 402 run faults and an MIT run errs by up to 0.1 rad).
+Below 10 Hz the loop tracks worse (at 6.3 Hz, 0.05 rad RMS on the shoulder, 0.2 rad peaks on a wrist):
+TRACKING scales the tracking bounds and the tracking-error fault by 10 Hz / RATE_HZ. The emulated arm
+integrates at 100 Hz (it could not keep 1 kHz there) and starts hanging down, in its stable equilibrium:
+a cold first cycle in the VM comes a few hundred ms late, and an arm held out against gravity would sag
+past the supervision's 0.2 rad before the loop caught it. Tracking at the profile's own rate is asserted on the host (tests/test_can.py).
 """
 
 from __future__ import annotations
@@ -88,10 +90,11 @@ def reference_cycle_s() -> float:
 
 
 GUEST_CYCLE_S = reference_cycle_s()
-RATE_HZ = min(10.0, max(1.0, round(1.0 / (60 * GUEST_CYCLE_S), 1)))
+RATE_HZ = min(10.0, max(1.0, round(1.0 / (38 * GUEST_CYCLE_S), 1)))
 DT = 1.0 / RATE_HZ
+TRACKING = 10.0 / RATE_HZ
 SLOW_LOOP = (f"rate_hz={RATE_HZ}", f"bus.reply_timeout_s={0.8 * DT:.4f}", f"controller.surface.p3={3 * DT:.4f}",
-             f"controller.reaching.k={0.2 / DT:.4f}")
+             f"controller.reaching.k={0.2 / DT:.4f}", f"safety.max_tracking_error={0.2 * TRACKING:.3f}")
 SLOW_ARM = ("emulator.physics_rate_hz=100", f"emulator.watchdog_s={5 * DT:.4f}",
             "plant.q0=[0, 1.5708, 0, -1.5708, 0, 0]")
 BLEND_S = 2.0  # the profiles' trajectory.blend_s: from the measured pose into the reference
@@ -294,7 +297,7 @@ def test_emulate_and_run_in_two_processes_over_vcan0(tmp_path, profile):
 
     e = log.fields["q_des"] - log.fields["q_meas"]
     rms_after = np.sqrt(np.mean(e[log.t >= BLEND_S] ** 2, axis=0))
-    assert np.all(rms_after < [0.04, 0.04, 0.04, 0.1, 0.1, 0.1]), rms_after
+    assert np.all(rms_after < np.array([0.04, 0.04, 0.04, 0.1, 0.1, 0.1]) * TRACKING), rms_after
     assert np.all(np.ptp(log.fields["q_meas"], axis=0) > 0.2)  # it moved with the reference
 
     logged = frames(path)
@@ -341,7 +344,7 @@ def test_the_emulated_arm_killed_mid_run_is_a_safe_stop(tmp_path, profile):
 
 class ShapedQueue:
     """vcan0 made a slow bus with a short transmit queue, for the given CAN IDs only: they go through a
-    200 kbit/s token bucket whose queue holds `txqueuelen` frames (a pfifo takes the device's), so that
+    100 kbit/s token bucket whose queue holds `txqueuelen` frames (a pfifo takes the device's), so that
     one cycle's burst of commands overflows it and sends fail with ENOBUFS. Other frames (the emulated
     motors' replies: other nodes on a real bus) pass unshaped."""
 
@@ -355,7 +358,7 @@ class ShapedQueue:
     def __enter__(self) -> ShapedQueue:
         subprocess.run(["ip", "link", "set", VCAN, "txqueuelen", str(self.txqueuelen)], check=True)
         self._tc("qdisc", "add", "dev", VCAN, "root", "handle", "1:", "prio", "bands", "2", "priomap", *["1"] * 16)
-        self._tc("qdisc", "add", "dev", VCAN, "parent", "1:1", "handle", "10:", "tbf", "rate", "200kbit",
+        self._tc("qdisc", "add", "dev", VCAN, "parent", "1:1", "handle", "10:", "tbf", "rate", "100kbit",
                  "burst", "16", "latency", "1s")
         self._tc("qdisc", "add", "dev", VCAN, "parent", "10:1", "handle", "20:", "pfifo")
         match = "canid(" + " ".join(f"sff 0x{i:x}" for i in self.ids) + ")"
@@ -374,12 +377,13 @@ class ShapedQueue:
 
 
 def test_a_cycle_that_overflows_the_transmit_queue_is_retried_not_fatal(tmp_path):
-    """Six MIT commands a cycle into a transmit queue of three at 200 kbit/s (a frame leaves every
-    0.64 ms): a send fails with ENOBUFS whenever the commands come faster than the queue drains (in the
-    VM, in about half the cycles), the bounded back-off (up to 1.55 ms) waits for room, and the run
-    completes with every command sent and each refused frame retried."""
+    """Six MIT commands a cycle, sent back to back, into a transmit queue of one at 100 kbit/s (a frame
+    leaves every 1.28 ms): a send fails with ENOBUFS whenever a command follows the one before within
+    1.28 ms (in the VM the six leave about 0.5 ms apart), the bounded back-off (up to 1.55 ms) waits for
+    room, and the run completes with every command sent and each refused frame retried. (A queue of
+    three at 200 kbit/s overflowed only when the host sent faster than the VM on a busy machine does.)"""
     needs_net_admin()
-    with Emulator("canbus") as emulator, ShapedQueue(ids=[1, 2, 3, 4, 5, 6], txqueuelen=3) as queue:
+    with Emulator("canbus") as emulator, ShapedQueue(ids=[1, 2, 3, 4, 5, 6], txqueuelen=1) as queue:
         run = start_run("canbus", tmp_path, 4.0)
         out, err = finish(run)
         dropped = queue.dropped()
