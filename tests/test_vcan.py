@@ -14,8 +14,10 @@ development machine: 2.6 ms, so 10 Hz, where 10 Hz held with a wide margin; 19×
 replies are awaited for 80 % of the period, the motors' CAN timeout is 5 periods, and the sliding surface
 and reaching gain follow the period (p3 = 3·dt, k = 0.2/dt: 0.3 s and 2 at 10 Hz; with the profiles'
 400 Hz gains, p3 = 0.1 s and k = 5, a 10 Hz CiA 402 run faults and an MIT run errs by up to 0.1 rad).
-Below 10 Hz the loop tracks worse (at 6.3 Hz, 0.05 rad RMS on the shoulder, 0.2 rad peaks on a wrist):
-TRACKING scales the tracking bounds and the tracking-error fault by 10 Hz / RATE_HZ. The emulated arm
+At these rates the light wrists limit-cycle (their torque is a few steps of the motors' 12-bit code):
+peaks of 0.25 rad were measured at 9 Hz, so the tracking-error fault sits at 0.5 rad, not the profiles'
+0.2 rad; below 10 Hz the loop tracks worse still (at 6.3 Hz, 0.05 rad RMS on the shoulder), and TRACKING
+scales the tracking bounds and that fault by 10 Hz / RATE_HZ. The emulated arm
 integrates at 100 Hz (it could not keep 1 kHz there) and starts hanging down, in its stable equilibrium:
 a cold first cycle in the VM comes a few hundred ms late, and an arm held out against gravity would sag
 past the supervision's 0.2 rad before the loop caught it. Tracking at the profile's own rate is asserted on the host (tests/test_can.py).
@@ -94,7 +96,7 @@ RATE_HZ = min(10.0, max(1.0, round(1.0 / (38 * GUEST_CYCLE_S), 1)))
 DT = 1.0 / RATE_HZ
 TRACKING = 10.0 / RATE_HZ
 SLOW_LOOP = (f"rate_hz={RATE_HZ}", f"bus.reply_timeout_s={0.8 * DT:.4f}", f"controller.surface.p3={3 * DT:.4f}",
-             f"controller.reaching.k={0.2 / DT:.4f}", f"safety.max_tracking_error={0.2 * TRACKING:.3f}")
+             f"controller.reaching.k={0.2 / DT:.4f}", f"safety.max_tracking_error={0.5 * TRACKING:.3f}")
 SLOW_ARM = ("emulator.physics_rate_hz=100", f"emulator.watchdog_s={5 * DT:.4f}",
             "plant.q0=[0, 1.5708, 0, -1.5708, 0, 0]")
 BLEND_S = 2.0  # the profiles' trajectory.blend_s: from the measured pose into the reference
