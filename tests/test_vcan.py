@@ -17,10 +17,11 @@ and reaching gain follow the period (p3 = 3·dt, k = 0.2/dt: 0.3 s and 2 at 10 H
 At these rates the light wrists limit-cycle (their torque is a few steps of the motors' 12-bit code):
 peaks of 0.25 rad were measured at 9 Hz, so the tracking-error fault sits at 0.5 rad, not the profiles'
 0.2 rad; below 10 Hz the loop tracks worse still (at 6.3 Hz, 0.05 rad RMS on the shoulder), and TRACKING
-scales the tracking bounds and that fault by 10 Hz / RATE_HZ. The emulated arm
-integrates at 100 Hz (it could not keep 1 kHz there) and starts hanging down, in its stable equilibrium:
-a cold first cycle in the VM comes a few hundred ms late, and an arm held out against gravity would sag
-past the supervision's 0.2 rad before the loop caught it. Tracking at the profile's own rate is asserted on the host (tests/test_can.py).
+scales the tracking bounds and that fault by 10 Hz / RATE_HZ. The emulated arm integrates at 100 Hz (it
+could not keep 1 kHz there) and starts hanging down, in its stable equilibrium: a cold first cycle in the
+VM comes a few hundred ms late, and an arm held out against gravity would sag past the supervision's
+0.2 rad before the loop caught it. Tracking at the profile's own rate is asserted on the host
+(tests/test_can.py).
 """
 
 from __future__ import annotations
