@@ -207,7 +207,8 @@ class Experiment:
             if self.on_can:
                 self.session.transport.sink = lambda t, d, m: log.record(FRAMES_TOPIC, t, frame_record(t, d, m))
             if realtime:
-                notes = tune_for_realtime(p.realtime.priority, p.realtime.cpu, self.session.realtime_threads())
+                helpers = self.session.realtime_threads() + tuple(filter(None, [log.writer_thread()]))
+                notes = tune_for_realtime(p.realtime.priority, p.realtime.cpu, helpers)
                 for note in notes:
                     log.event(0.0, "info", "real-time", note)
                 if p.realtime.gc_freeze:

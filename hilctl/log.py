@@ -144,6 +144,11 @@ class RunLog:
         self._thread = threading.Thread(target=self._run, name=f"RunLog({self.path.name})", daemon=True)
         self._thread.start()
 
+    def writer_thread(self) -> int | None:
+        """Native id of the writer thread: a real-time loop gives it its priority, since a writer descheduled
+        while it holds the interpreter's lock would hold up the loop too."""
+        return self._thread.native_id
+
     @property
     def cycles_written(self) -> int:
         return self._written

@@ -168,7 +168,7 @@ class SafetyConfig(Section):
     max_tracking_error: PositiveFloat | None = None  # rad; None = not supervised
     max_stale_cycles: Annotated[int, Field(ge=1)] = 3  # cycles without a joint's reply before a fault
     max_consecutive_overruns: Annotated[int, Field(ge=1)] = 10  # missed deadlines in a row before a fault
-    max_missed_periods: Annotated[int, Field(ge=1)] = 5  # periods lost between two cycles (a stall): a fault
+    max_missed_periods: Annotated[int, Field(ge=1)] = 10  # periods lost between two cycles (a stall): a fault
 
 
 class LogConfig(Section):

@@ -70,7 +70,7 @@ class Supervisor:
 
     def __init__(self, q_min, q_max, v_max, position_margin: float, velocity_margin: float,
                  max_tracking_error: float | None, max_stale_cycles: int = 3,
-                 max_consecutive_overruns: int = 10, max_missed_periods: int = 5):
+                 max_consecutive_overruns: int = 10, max_missed_periods: int = 10):
         self.q_lo = np.asarray(q_min, float) - position_margin
         self.q_hi = np.asarray(q_max, float) + position_margin
         self.v_hi = np.asarray(v_max, float) + velocity_margin
