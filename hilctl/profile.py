@@ -15,34 +15,63 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from hilctl.controllers import PRESETS
 from hilctl.errors import ProfileError
+from hilctl.safeio import check_name, read_regular
 
-PositiveFloat = Annotated[float, Field(gt=0)]
-NonNegativeFloat = Annotated[float, Field(ge=0)]
-# Per-joint quantities: one number for every joint, or a list with one entry per joint.
-PerJoint = float | list[float]
-NonNegativePerJoint = NonNegativeFloat | list[NonNegativeFloat]
-PositivePerJoint = PositiveFloat | list[PositiveFloat]
+# Hard limits on what a profile may be: a profile is small, hand-written text, and anything far past
+# these is a mistake or an attack (a 42 MB file, an alias bomb, nesting that overflows the parser's stack).
+MAX_PROFILE_BYTES = 1_000_000
+MAX_DEPTH = 32  # nested mappings and lists
+MAX_NODES = 100_000  # YAML nodes once every alias is expanded
+MAX_TEXT = 10_000  # characters in any one string value (a description), after expanding aliases
+MAX_JOINTS = 15  # the cycle message's layout (hilctl.cycle_codec)
+
+# Every float is finite (the config below) and bounded: a value past its bound (omega0 = 1e200, a
+# disturbance of 1e308 N·m) overflows the maths before supervision can stop anything, or is a typo.
+HUGE = 1e6
+PositiveFloat = Annotated[float, Field(gt=0, le=HUGE)]
+NonNegativeFloat = Annotated[float, Field(ge=0, le=HUGE)]
+Seconds = Annotated[float, Field(ge=0, le=86_400)]
+Signed = Annotated[float, Field(ge=-HUGE, le=HUGE)]
+Angle = Annotated[float, Field(ge=-100, le=100)]  # rad: positions, amplitudes, offsets
+AngularRate = Annotated[float, Field(ge=-1e4, le=1e4)]  # rad/s
+Scale = Annotated[float, Field(gt=0, le=100)]
+Bandwidth = Annotated[float, Field(gt=0, le=1e4)]  # rad/s; ω0⁶ must stay far from overflow
+Std = Annotated[float, Field(ge=0, le=1)]  # rad
+Text = Annotated[str, Field(max_length=MAX_TEXT)]
+Name = Annotated[str, Field(max_length=255)]
+PathText = Annotated[str, Field(max_length=4095)]
+Count = Annotated[int, Field(ge=1, le=1_000_000)]
+
+
+def per_joint(item):
+    """One number for every joint, or a list with one entry per joint."""
+    return item | Annotated[list[item], Field(max_length=MAX_JOINTS)]
+
+
+PerJoint = per_joint(Signed)
+NonNegativePerJoint = per_joint(NonNegativeFloat)
+PositivePerJoint = per_joint(PositiveFloat)
 ControllerName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
 
 
 class Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 class RobotConfig(Section):
-    urdf: str = Field("ur5", description="builtin model name (ur5) or a URDF path, relative to the profile")
+    urdf: PathText = Field("ur5", description="builtin model name (ur5) or a URDF path, relative to the profile")
     armature: NonNegativePerJoint = Field(0.0, description="reflected rotor inertia per joint (kg·m²)")
 
 
 class Uncertainty(Section):
-    mass_scale: PositiveFloat = 1.0
-    inertia_scale: PositiveFloat = 1.0
+    mass_scale: Scale = 1.0
+    inertia_scale: Scale = 1.0
 
 
 class Friction(Section):
     viscous: NonNegativePerJoint = 0.0  # N·m·s/rad
     coulomb: NonNegativePerJoint = 0.0  # N·m
-    coulomb_velocity: PositiveFloat = 0.05  # rad/s, width of the smoothed sign
+    coulomb_velocity: Annotated[float, Field(gt=0, le=1e3)] = 0.05  # rad/s, width of the smoothed sign
 
 
 class PlantConfig(Section):
@@ -50,73 +79,73 @@ class PlantConfig(Section):
     substeps: Annotated[int, Field(ge=1, le=1000)] = 1
     uncertainty: Uncertainty = Uncertainty()
     friction: Friction = Friction()
-    noise_std: NonNegativeFloat = 0.0  # rad, Gaussian position noise
-    quantization: NonNegativeFloat = 0.0  # rad per encoder count, 0 = off
-    q0: PerJoint = 0.0
-    v0: PerJoint = 0.0
+    noise_std: Std = 0.0  # rad, Gaussian position noise
+    quantization: Std = 0.0  # rad per encoder count, 0 = off
+    q0: per_joint(Angle) = 0.0
+    v0: per_joint(AngularRate) = 0.0
 
 
 class BusConfig(Section):
-    interface: str = "socketcan"  # any python-can interface: socketcan, virtual, pcan, slcan, …
-    channel: str = "can0"
+    interface: Name = "socketcan"  # any python-can interface: socketcan, virtual, pcan, slcan, …
+    channel: Name = "can0"
     bitrate: Annotated[int, Field(gt=0, le=8_000_000)] = 1_000_000
     max_load: Annotated[float, Field(gt=0, le=1)] = 0.8  # leave room for SDO, heartbeat, retransmissions
-    reply_timeout_s: PositiveFloat | None = None  # None: half the control period
+    reply_timeout_s: Annotated[float, Field(gt=0, le=10)] | None = None  # None: half the control period
 
 
 class DriverConfig(Section):
-    name: str = "mit"  # a driver of the entry-point group hilctl.drivers
+    name: Name = "mit"  # a driver of the entry-point group hilctl.drivers
     params: dict[str, Any] = {}  # the driver's own settings (IDs, ranges); the driver validates them
 
 
 class RealtimeConfig(Section):
     priority: Annotated[int, Field(ge=0, le=99)] = 40  # SCHED_FIFO priority; 0 = don't ask
-    cpu: Annotated[int, Field(ge=0)] | None = None  # pin the loop to this core
+    cpu: Annotated[int, Field(ge=0, le=4095)] | None = None  # pin the loop to this core
     gc_freeze: bool = True  # no garbage collection pauses inside the loop
 
 
 class EmulatorFaults(Section):
-    silent: dict[int, NonNegativeFloat] = {}  # joint (1-based) → stops replying from t (s)
-    malformed: dict[int, NonNegativeFloat] = {}  # joint → its replies are one byte short from t
-    wrong_id: dict[int, NonNegativeFloat] = {}  # joint → its replies come on arbitration ID + 1 from t
-    motor_fault: dict[int, tuple[NonNegativeFloat, str]] = {}  # joint → [t, fault name]
-    late_from_s: NonNegativeFloat | None = None  # replies arrive late_s late from this time on
-    late_s: NonNegativeFloat = 0.0
-    die_at_s: NonNegativeFloat | None = None  # the emulated arm stops answering altogether
+    silent: dict[int, Seconds] = {}  # joint (1-based) → stops replying from t (s)
+    malformed: dict[int, Seconds] = {}  # joint → its replies are one byte short from t
+    wrong_id: dict[int, Seconds] = {}  # joint → its replies come on arbitration ID + 1 from t
+    motor_fault: dict[int, tuple[Seconds, Name]] = {}  # joint → [t, fault name]
+    late_from_s: Seconds | None = None  # replies arrive late_s late from this time on
+    late_s: Annotated[float, Field(ge=0, le=10)] = 0.0
+    die_at_s: Seconds | None = None  # the emulated arm stops answering altogether
 
 
 class EmulatorConfig(Section):
     physics_rate_hz: Annotated[float, Field(gt=0, le=20_000)] = 1000.0
-    watchdog_s: PositiveFloat = 0.1  # motors disable themselves when commands stop this long
+    watchdog_s: Annotated[float, Field(gt=0, le=60)] = 0.1  # motors disable themselves when commands stop this long
     faults: EmulatorFaults = EmulatorFaults()
 
 
 class DisturbanceConfig(Section):
     kind: Literal["none", "paper", "constant"] = "none"
-    scale: float = 1.0
+    scale: Annotated[float, Field(ge=-1e3, le=1e3)] = 1.0
     values: PerJoint = 0.0  # N·m, for kind 'constant'
 
 
 class TrajectoryConfig(Section):
     kind: Literal["sine"] = "sine"
-    amplitude: PerJoint = 1.0  # rad
-    omega: PerJoint = 1.0  # rad/s
-    phase: PerJoint = 0.0  # rad
-    offset: PerJoint = 0.0  # rad
-    blend_s: NonNegativeFloat = 0.0  # start from the measured pose and blend into the reference
+    amplitude: per_joint(Angle) = 1.0  # rad
+    omega: per_joint(AngularRate) = 1.0  # rad/s
+    phase: per_joint(Annotated[float, Field(ge=-1e4, le=1e4)]) = 0.0  # rad
+    offset: per_joint(Angle) = 0.0  # rad
+    blend_s: Seconds = 0.0  # start from the measured pose and blend into the reference
     relative: bool = False  # offset counts from the measured start pose (needs blend_s > 0)
 
 
 class EsoConfig(Section):
-    omega0: PositiveFloat = 8.0
+    omega0: Bandwidth = 8.0
     alpha1: Annotated[float, Field(gt=0, le=1)] = 0.5
     alpha2: Annotated[float, Field(gt=0, le=1)] = 0.25
-    delta: PositiveFloat = 0.01
+    delta: Annotated[float, Field(gt=0, le=10)] = 0.01
 
 
 class KalmanConfig(Section):
-    omega0: PositiveFloat = 40.0  # rad/s, approximate filter bandwidth (sets the jerk noise)
-    measurement_std: PositiveFloat = 1e-4  # rad, the filter's R = σ²
+    omega0: Bandwidth = 40.0  # rad/s, approximate filter bandwidth (sets the jerk noise)
+    measurement_std: Annotated[float, Field(gt=0, le=1)] = 1e-4  # rad, the filter's R = σ²
 
 
 class ObserverConfig(Section):
@@ -127,9 +156,9 @@ class ObserverConfig(Section):
 
 class SurfaceConfig(Section):
     p1: PositiveFloat = 0.5
-    r1: PositiveFloat = 1.8
+    r1: Annotated[float, Field(gt=0, le=10)] = 1.8
     p2: PositiveFloat = 0.05
-    r2: PositiveFloat = 1.4
+    r2: Annotated[float, Field(gt=0, le=10)] = 1.4
     p3: PositiveFloat = 0.1
 
     @model_validator(mode="after")
@@ -144,7 +173,7 @@ class ReachingConfig(Section):
     k: NonNegativeFloat = 10.0
     gain_rate: NonNegativeFloat = 5.0
     eta: Annotated[float, Field(gt=0, lt=1)] = 0.5
-    boundary: PositiveFloat = 0.02
+    boundary: Annotated[float, Field(gt=0, le=1e3)] = 0.02
 
 
 class CtcConfig(Section):
@@ -160,25 +189,25 @@ class ControllerConfig(Section):
 
 class SafetyConfig(Section):
     torque_limit: PositivePerJoint | None = None  # N·m; None = the URDF's effort limits
-    torque_rate_limit: PositiveFloat | None = None  # N·m/s; None = off
-    position_margin: NonNegativeFloat = 0.05  # rad past a URDF limit before a fault
-    velocity_margin: NonNegativeFloat = 0.5  # rad/s over a URDF limit before a fault
-    max_tracking_error: PositiveFloat | None = None  # rad; None = not supervised
-    max_stale_cycles: Annotated[int, Field(ge=1)] = 3  # cycles without a joint's reply before a fault
-    max_consecutive_overruns: Annotated[int, Field(ge=1)] = 10  # missed deadlines in a row before a fault
+    torque_rate_limit: Annotated[float, Field(gt=0, le=1e9)] | None = None  # N·m/s; None = off
+    position_margin: Annotated[float, Field(ge=0, le=100)] = 0.05  # rad past a URDF limit before a fault
+    velocity_margin: Annotated[float, Field(ge=0, le=1e4)] = 0.5  # rad/s over a URDF limit before a fault
+    max_tracking_error: Annotated[float, Field(gt=0, le=100)] | None = None  # rad; None = not supervised
+    max_stale_cycles: Count = 3  # cycles without a joint's reply before a fault
+    max_consecutive_overruns: Count = 10  # missed deadlines in a row before a fault
 
 
 class LogConfig(Section):
-    dir: str = "logs"
+    dir: PathText = "logs"
 
 
 class Profile(Section):
-    description: str = ""
+    description: Text = ""
     rate_hz: Annotated[float, Field(gt=0, le=100_000)] = 1000.0
     duration_s: Annotated[float, Field(gt=0, le=86_400)] = 10.0
-    seed: Annotated[int, Field(ge=0)] = 0
-    controllers: Annotated[list[ControllerName], Field(min_length=1)] = ["e-e-nftsmc"]
-    transient_s: NonNegativeFloat = 2.0  # errors after this time are the steady-state figures
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0
+    controllers: Annotated[list[ControllerName], Field(min_length=1, max_length=16)] = ["e-e-nftsmc"]
+    transient_s: Seconds = 2.0  # errors after this time are the steady-state figures
     robot: RobotConfig = RobotConfig()
     plant: PlantConfig = PlantConfig()
     disturbance: DisturbanceConfig = DisturbanceConfig()
@@ -219,36 +248,121 @@ def shipped_profiles() -> dict[str, Path]:
 
 def find_profile(name_or_path: str) -> Path:
     """A path, else ./profiles/NAME.yaml, else a profile shipped with hilctl."""
+    why = check_name(name_or_path)
+    if why is not None:
+        raise ProfileError(f"profile {_short(name_or_path)}: {why}")
     as_path = Path(name_or_path).expanduser()
-    if as_path.suffix in (".yaml", ".yml") or as_path.is_file():
-        if not as_path.is_file():
+    if as_path.suffix in (".yaml", ".yml") or "/" in name_or_path or (as_path.exists() and not as_path.is_dir()):
+        if as_path.is_dir():
+            raise ProfileError(f"{as_path}: is a directory, not a profile file")
+        if not as_path.exists():
             raise ProfileError(f"profile file not found: {as_path}")
-        return as_path
+        return as_path  # what else it is (a FIFO, a device) is said when it is read
     local = Path("profiles") / f"{name_or_path}.yaml"
-    if local.is_file():
+    if local.exists() and not local.is_dir():
         return local
     shipped = shipped_profiles()
     if name_or_path in shipped:
         return shipped[name_or_path]
-    raise ProfileError(f"unknown profile {name_or_path!r}; known: {', '.join(sorted(shipped))}")
+    raise ProfileError(f"unknown profile {_short(name_or_path)}; known: {', '.join(sorted(shipped))}")
+
+
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader with hilctl's limits: nesting depth (its composer recurses, so a deep file
+    is a RecursionError), duplicate keys (PyYAML keeps the last one silently)."""
+
+    def __init__(self, stream):
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent, index):
+        self._depth += 1
+        try:
+            if self._depth > MAX_DEPTH:
+                raise yaml.composer.ComposerError(None, None, f"nested deeper than {MAX_DEPTH} levels",
+                                                  self.peek_event().start_mark)
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            seen = set()
+            for key_node, _ in node.value:
+                if isinstance(key_node, yaml.ScalarNode) and key_node.tag != "tag:yaml.org,2002:merge":
+                    key = (key_node.tag, key_node.value)
+                    if key in seen:
+                        raise yaml.constructor.ConstructorError(
+                            None, None, f"duplicate key {_short(key_node.value)}", key_node.start_mark)
+                    seen.add(key)
+        return super().construct_mapping(node, deep)
+
+
+def _expanded_size(node, memo: dict[int, tuple[int, int]]) -> tuple[int, int]:
+    """(nodes, characters) of the node with every alias expanded; an alias is the same node object
+    again, so the memo makes this linear in the text while the count is of the expansion."""
+    got = memo.get(id(node))
+    if got is not None:
+        return got
+    if isinstance(node, yaml.ScalarNode):
+        size = (1, len(node.value))
+    else:
+        children = [c for pair in node.value for c in pair] if isinstance(node, yaml.MappingNode) else node.value
+        counts = [_expanded_size(c, memo) for c in children]
+        size = (1 + sum(c[0] for c in counts), sum(c[1] for c in counts))
+    memo[id(node)] = size
+    return size
+
+
+def load_yaml(text: str, where: str) -> Any:
+    """YAML text (a profile, a sweep file, a --set value) under hilctl's limits; one-line ProfileErrors
+    naming `where`, with the line and column for a syntax error."""
+    loader = _Loader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        nodes, chars = _expanded_size(node, {})
+        if nodes > MAX_NODES:
+            raise ProfileError(f"{where}: {nodes:,} YAML nodes once its aliases are expanded; the limit is "
+                               f"{MAX_NODES:,}")
+        if chars > MAX_PROFILE_BYTES:
+            raise ProfileError(f"{where}: {chars:,} characters once its aliases are expanded; the limit is "
+                               f"{MAX_PROFILE_BYTES:,}")
+        return loader.construct_document(node)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f"{where}:{mark.line + 1}:{mark.column + 1}" if mark else where
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ProfileError(f"{at}: malformed YAML: {_short(problem, 200, as_text=True)}") from None
+    except RecursionError:  # a guard only: compose_node's depth limit comes first
+        raise ProfileError(f"{where}: nested too deeply") from None
+    finally:
+        loader.dispose()
 
 
 def read_yaml_mapping(path: Path, what: str = "a profile") -> dict[str, Any]:
     """A YAML file's top-level mapping ({} when empty); one-line errors with the file, line and column."""
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        raw = read_regular(path, MAX_PROFILE_BYTES)
     except OSError as exc:
-        raise ProfileError(f"{path}: cannot read: {exc.strerror}") from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"{path}:{mark.line + 1}:{mark.column + 1}" if mark else str(path)
-        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise ProfileError(f"{where}: malformed YAML: {problem}") from None
+        raise ProfileError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ProfileError(f"{path}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start})") from None
+    data = load_yaml(text, str(path))
     if data is None:
         return {}
     if not isinstance(data, dict):
         raise ProfileError(f"{path}: {what} must be a mapping of keys, got {type(data).__name__}")
     return data
+
+
+def _short(value: Any, limit: int = 80, as_text: bool = False) -> str:
+    """A value as shown in an error: its repr, cut to a line (a 50 MB value must not be echoed)."""
+    text = value if as_text else repr(value)
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 def _merge(base: dict[str, Any], top: dict[str, Any], section: type[BaseModel]) -> dict[str, Any]:
@@ -297,12 +411,18 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     """'a.b=value' → (['a', 'b'], value parsed as YAML, so numbers, lists and null work)."""
     key, sep, raw = text.partition("=")
     if not sep or not key.strip():
-        raise ProfileError(f"--set {text!r}: expected KEY=VALUE, e.g. --set observer.kalman.omega0=30")
+        raise ProfileError(f"--set {_short(text)}: expected KEY=VALUE, e.g. --set observer.kalman.omega0=30")
+    keys = key.strip().split(".")
+    if not all(part.strip() for part in keys):
+        raise ProfileError(f"--set {_short(text)}: {_short(key.strip())} is not a dotted key (an empty part), "
+                           "e.g. --set observer.kalman.omega0=30")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
-    except yaml.YAMLError:
+        value = load_yaml(raw, f"--set {_short(text)}") if raw.strip() else ""
+    except ProfileError as exc:
+        if "malformed YAML" not in str(exc):
+            raise  # over a limit: not to be taken as a string either
         value = raw
-    return key.strip().split("."), value
+    return [part.strip() for part in keys], value
 
 
 def _apply(data: dict[str, Any], keys: list[str], value: Any, label: str) -> None:
@@ -346,9 +466,9 @@ def _describe(exc: ValidationError, path: Path, overridden: dict[str, str]) -> s
     msg = err["msg"].removeprefix("Value error, ")
     value = err.get("input")
     if culprit is not None:
-        shown = "" if index is None else f": [{index}] = {value!r}"
+        shown = "" if index is None else f": [{index}] = {_short(value)}"
     else:
-        shown = "" if isinstance(value, dict) else f" = {value!r}"
+        shown = "" if isinstance(value, dict) else f" = {_short(value)}"
     return f"{where}{shown}: {msg}{suffix}"
 
 

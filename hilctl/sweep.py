@@ -45,7 +45,15 @@ from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
 from hilctl.errors import HilctlError, ProfileError
 from hilctl.log import EVENT_KINDS, TIMING_TOPIC, LogData
 from hilctl.model import BUILTIN_MODELS
-from hilctl.profile import LoadedProfile, Profile, Section, load_profile, parse_override, read_yaml_mapping
+from hilctl.profile import (
+    LoadedProfile,
+    Profile,
+    Section,
+    load_profile,
+    load_yaml,
+    parse_override,
+    read_yaml_mapping,
+)
 from hilctl.report import METRICS, OBSERVER_METRICS
 
 MANIFEST, TABLE, TIMING, POINTS, LOGS = "sweep.yaml", "results.csv", "timing.csv", "points", "logs"
@@ -103,8 +111,10 @@ def parse_grid(text: str) -> tuple[str, list]:
     if not sep or not key.strip():
         raise ProfileError(f"{label}: expected KEY=V1,V2,…, e.g. --grid observer.eso.omega0=8,20,50")
     try:
-        values = yaml.safe_load(f"[{raw}]")
-    except yaml.YAMLError:
+        values = load_yaml(f"[{raw}]", label)
+    except ProfileError as exc:
+        if "malformed YAML" not in str(exc):
+            raise
         raise ProfileError(f"{label}: malformed value list (values are YAML, separated by commas)") from None
     if not values:
         raise ProfileError(f"{label}: empty value list")
@@ -567,11 +577,9 @@ def _manifest(sweep: Sweep, no_logs: bool) -> dict:
 
 def read_manifest(folder: Path) -> dict:
     try:
-        data = yaml.safe_load((folder / MANIFEST).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise HilctlError(f"{folder}: not a sweep folder (no readable {MANIFEST}: {exc.strerror})") from None
-    except yaml.YAMLError:
-        raise HilctlError(f"{folder / MANIFEST}: malformed YAML") from None
+        data = read_yaml_mapping(folder / MANIFEST, "a sweep manifest")
+    except ProfileError as exc:
+        raise HilctlError(f"{folder}: not a readable sweep folder ({exc})") from None
     if not isinstance(data, dict) or not {"sweep", "params", "joints", "controllers"} <= set(data):
         raise HilctlError(f"{folder / MANIFEST}: not a hilctl sweep manifest")
     return data
