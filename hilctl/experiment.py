@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import os
 import platform
 import sys
 import tempfile
@@ -22,7 +23,7 @@ from hilctl.builders import load_robot, make_controller, make_observer, make_pla
 from hilctl.canrun import CanSession, bus_load, injected_faults, make_driver
 from hilctl.clock import RealTimeClock, SimClock, tune_for_realtime, untune
 from hilctl.errors import HilctlError, LogError, ProfileError, RunLogFailed
-from hilctl.log import FRAMES_TOPIC, TIMING_TOPIC, RunLog
+from hilctl.log import FRAMES_TOPIC, TIMING_TOPIC, LogExists, RunLog
 from hilctl.loop import LoopOutcome, LoopParts, compile_kernels, run_loop, signals_held
 from hilctl.model import Robot
 from hilctl.profile import LoadedProfile
@@ -52,9 +53,11 @@ class RunResult:
 
 
 def log_path_for(log_dir: Path, profile_name: str, controller: str, now: datetime) -> Path:
-    stem = f"{now:%Y%m%d-%H%M%S}-{profile_name}-{controller}"
+    """The first free time-stamped name. Only a guess: RunLog creates the file exclusively, and the
+    loser of a race for a name asks again (the winner's file now takes that name)."""
+    stem = f"{now:%Y%m%d-%H%M%S}-{profile_name[:120]}-{controller}"  # a name must fit NAME_MAX
     path, i = log_dir / f"{stem}.mcap", 2
-    while path.exists():
+    while os.path.lexists(path):  # a dangling link counts as taken: it is never written through
         path, i = log_dir / f"{stem}-{i}.mcap", i + 1
     return path
 
@@ -177,15 +180,24 @@ class Experiment:
             if self.session.needs_consent and not self.consented:
                 self.close()
                 raise HilctlError("torque on a real bus needs the preflight and consent first (hilctl run)")
-        path = log_path or log_path_for(self.log_dir, lp.source.stem, self.controller, datetime.now(timezone.utc))
+        now = datetime.now(timezone.utc)
         started = time.perf_counter()
         metadata = run_metadata(lp, self.controller, self.observer_kind, self.robot, self.tau_max)
         if self.on_can:
             metadata |= {"bus": f"{self.session.interface}:{self.session.channel}", "driver": p.driver.name,
                          "bus_load": f"{self.bus_load:.3f}", "emulated": str(self.emulate).lower()}
         try:
-            log = log_type(path, self.robot.n, self.plant.has_truth, metadata, lossless=not self.on_can,
-                         extra_topics=(TIMING_TOPIC, FRAMES_TOPIC) if self.on_can else ())
+            for _ in range(100):
+                path = log_path or log_path_for(self.log_dir, lp.source.stem, self.controller, now)
+                try:
+                    log = log_type(path, self.robot.n, self.plant.has_truth, metadata, lossless=not self.on_can,
+                                   extra_topics=(TIMING_TOPIC, FRAMES_TOPIC) if self.on_can else ())
+                    break
+                except LogExists:
+                    if log_path is not None:
+                        raise
+            else:
+                raise LogError(f"cannot write a log in {self.log_dir}: 100 names in a row were taken")
         except BaseException:
             self.close()  # nothing was enabled yet; release the bus and the emulated arm
             raise

@@ -40,6 +40,7 @@ from hilctl.cycle_codec import (
 )
 from hilctl.errors import LogError
 from hilctl.mcap_writer import BlockWriter
+from hilctl.safeio import create_exclusive, open_regular
 
 CYCLE_TOPIC, EVENT_TOPIC, METADATA_NAME = "/hil/cycle", "/hil/events", "hilctl"
 EVENT_KINDS = ("start", "stop", "fault", "info")
@@ -95,6 +96,10 @@ FRAME_SCHEMA = _schema("hilctl.CanFrame", "One raw CAN frame, as sent or receive
 EXTRA_CHANNELS = {TIMING_TOPIC: ("hilctl.Timing", TIMING_SCHEMA), FRAMES_TOPIC: ("hilctl.CanFrame", FRAME_SCHEMA)}
 
 
+class LogExists(LogError):
+    """The log's name is taken (by another run, or by anything planted there): pick another."""
+
+
 def _reason(exc: BaseException) -> str:
     return exc.strerror if isinstance(exc, OSError) and exc.strerror else f"{type(exc).__name__}: {exc}"
 
@@ -120,7 +125,12 @@ class RunLog:
         self.dropped = 0  # write_cycle/event calls not logged (writer failed, closed, or far behind)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "wb")  # closed by the writer thread
+            # Never over an existing file, never through a planted link: two runs in one second pick one
+            # name, and in a shared folder a link could point anywhere (see hilctl.safeio).
+            try:
+                self._file = create_exclusive(self.path)  # closed by the writer thread
+            except FileExistsError:
+                raise LogExists(f"cannot write log {self.path}: something is already there") from None
             self.start_ns = time.time_ns()
             w = self._writer = BlockWriter(self._file, chunk_size=CHUNK_SIZE)
             # The file object buffers this, so a full disk usually shows up later, via close().
@@ -403,7 +413,7 @@ def read_log(path) -> LogData:
     what = f"cannot read log {path}"
     gc.disable()  # millions of short-lived lists and floats would set off useless full collections
     try:
-        with open(path, "rb") as f:
+        with open_regular(path) as f:
             if f.read(len(_MAGIC)) != _MAGIC:
                 raise LogError(f"{what}: {'not an MCAP file' if f.tell() else 'file is empty'}")
             size = f.seek(0, 2)

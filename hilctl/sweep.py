@@ -529,6 +529,9 @@ def run_point(task: Task) -> PointResult:
         if task.log_path is None:
             result = exp.run(log_path=Path(f"{point.id}.mcap"), log_type=MemoryLog)
         else:
+            # A log left by an interrupted run of this point is replaced (the sweep holds the folder's lock;
+            # RunLog creates files exclusively and would refuse it).
+            Path(task.log_path).unlink(missing_ok=True)
             result = exp.run(log_path=Path(task.log_path))
     finally:
         _worker["running"] = False
@@ -551,6 +554,35 @@ class Folder:
     path: Path
     finished: dict[str, list[str]]  # point id → its row, from an earlier (interrupted) run of the sweep
     header: list[str]
+    lock: Any = None  # the open lock file: the folder is this process's until it exits or closes it
+
+
+LOCK = ".lock"
+
+
+def lock_folder(path: Path):
+    """An exclusive lock on the sweep's folder, held as long as the returned file stays open (the kernel
+    drops it when the process ends, however it ends). A second sweep on the folder would run the same
+    points again and rewrite the logs the first is writing: it is refused instead."""
+    import fcntl
+
+    try:
+        fd = os.open(path / LOCK, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+    except OSError as exc:
+        raise HilctlError(f"cannot lock the sweep folder {path}: {exc.strerror}") from None
+    lock = os.fdopen(fd, "r+")
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = lock.read(100).strip()
+        lock.close()
+        raise HilctlError(f"{path}: another sweep is running in this folder" + (f" ({holder})" if holder else "")
+                          + "; wait for it to finish, or choose another --out") from None
+    lock.seek(0)
+    lock.truncate()
+    lock.write(f"process {os.getpid()} on {socket.gethostname()}\n")
+    lock.flush()
+    return lock
 
 
 def _manifest(sweep: Sweep, no_logs: bool) -> dict:
@@ -622,8 +654,26 @@ def open_folder(sweep: Sweep, path: Path | None, no_logs: bool) -> Folder:
         if other["sweep"] != sweep.id:
             raise HilctlError(f"{path} holds another sweep ({other['sweep']}, {other.get('points')} points); "
                               f"this one is {sweep.id}: choose another --out")
-    elif path.exists() and any(path.iterdir()):
+    elif path.exists() and any(p.name != LOCK for p in path.iterdir()):
         raise HilctlError(f"{path} exists and is not a sweep folder: choose another --out")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise HilctlError(f"cannot write the sweep folder {path}: {exc.strerror}") from None
+    lock = lock_folder(path)
+    try:
+        return _open_locked(sweep, path, no_logs, header, lock)
+    except BaseException:
+        lock.close()
+        raise
+
+
+def _open_locked(sweep: Sweep, path: Path, no_logs: bool, header: list[str], lock) -> Folder:
+    if (path / MANIFEST).exists():  # again, under the lock: a sweep that started meanwhile wrote its own
+        other = read_manifest(path)
+        if other["sweep"] != sweep.id:
+            raise HilctlError(f"{path} holds another sweep ({other['sweep']}, {other.get('points')} points); "
+                              f"this one is {sweep.id}: choose another --out")
     try:
         (path / POINTS).mkdir(parents=True, exist_ok=True)
         manifest = _manifest(sweep, no_logs)
@@ -644,7 +694,7 @@ def open_folder(sweep: Sweep, path: Path | None, no_logs: bool) -> Folder:
         _write_table(path / TABLE, header, sorted(finished.values(), key=lambda r: known[r[0]].index))
     except OSError as exc:
         raise HilctlError(f"cannot write the sweep folder {path}: {exc.strerror}") from None
-    return Folder(path, finished, header)
+    return Folder(path, finished, header, lock)
 
 
 # --- running a sweep ------------------------------------------------------------------------------

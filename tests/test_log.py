@@ -13,8 +13,20 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+import hilctl.log
 from hilctl.errors import LogError
 from hilctl.log import CYCLE_FIELDS, TRUTH_FIELDS, RunLog, read_log
+from hilctl.safeio import create_exclusive
+
+
+@pytest.fixture(autouse=True)
+def devices_as_logs(monkeypatch):
+    """Some tests here log to /dev/full (a full disk) and /dev/null: RunLog creates only new files
+    (exclusively, never through a link), so these two devices are opened as they are."""
+    def create(path):
+        return open(path, "wb") if str(path) in ("/dev/full", os.devnull) else create_exclusive(path)
+
+    monkeypatch.setattr(hilctl.log, "create_exclusive", create)
 
 N_JOINTS = 6
 DT = 1e-3
