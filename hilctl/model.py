@@ -6,8 +6,10 @@ Pinocchio's `Model` is shared and never mutated after construction; every consum
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
+import xml.etree.ElementTree as ET
 from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib import resources
@@ -17,6 +19,7 @@ import numpy as np
 import pinocchio as pin
 
 from hilctl.errors import ModelError
+from hilctl.safeio import is_regular_file, read_regular
 
 BUILTIN_MODELS = ("ur5", "arm6_dm")
 
@@ -31,9 +34,68 @@ def urdf_path(name_or_path: str, relative_to: Path | None = None) -> Path:
     return path
 
 
+MAX_URDF_BYTES = 10_000_000
+INERTIA_KEYS = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
+
+
+def _number(text: str | None) -> float | None:
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        return None
+    return value if math.isfinite(value) else None
+
+
+def check_inertials(raw: bytes, path: Path) -> None:
+    """Every link's inertial element, as the controller will rely on it. urdfdom reads a mass or an
+    inertia it cannot parse (`${m}`, `nan`) as 0 and discards its message, and accepts a negative mass;
+    Pinocchio then refuses a non-positive-definite inertia with a bare RuntimeError. Each is named here."""
+    try:
+        root = ET.fromstring(raw)
+    except ET.ParseError:
+        return  # not XML: the URDF parser says why, in its own words (load_urdf)
+    for link in root.iter("link"):
+        inertial = link.find("inertial")
+        if inertial is None:
+            continue  # a massless link (a base, a tool frame) is allowed
+        name = link.get("name", "?")
+        where = f"URDF {path}: link {name!r}"
+        mass_el = inertial.find("mass")
+        mass = _number(None if mass_el is None else mass_el.get("value"))
+        if mass is None:
+            shown = "missing" if mass_el is None else repr(mass_el.get("value"))
+            raise ModelError(f"{where}: inertial mass {shown} is not a finite number")
+        if mass < 0:
+            raise ModelError(f"{where}: negative mass {mass:g} kg")
+        origin = inertial.find("origin")
+        for attr in ("xyz", "rpy"):
+            text = None if origin is None else origin.get(attr)
+            if text is not None and (len(text.split()) != 3 or any(_number(x) is None for x in text.split())):
+                raise ModelError(f"{where}: inertial origin {attr}={text!r} is not three finite numbers")
+        inertia_el = inertial.find("inertia")
+        values = {k: _number(None if inertia_el is None else inertia_el.get(k)) for k in INERTIA_KEYS}
+        bad = [k for k, v in values.items() if v is None]
+        if bad:
+            shown = "missing" if inertia_el is None or inertia_el.get(bad[0]) is None else repr(inertia_el.get(bad[0]))
+            raise ModelError(f"{where}: inertia {bad[0]} {shown} is not a finite number")
+        v = values
+        tensor = np.array([[v["ixx"], v["ixy"], v["ixz"]], [v["ixy"], v["iyy"], v["iyz"]],
+                           [v["ixz"], v["iyz"], v["izz"]]])
+        lowest = float(np.linalg.eigvalsh(tensor)[0])
+        if lowest < -1e-12 * max(1.0, float(np.abs(tensor).max())):
+            raise ModelError(f"{where}: the inertia tensor is not positive semi-definite (smallest eigenvalue "
+                             f"{lowest:g} kg·m²)")
+
+
 def load_urdf(path: Path) -> pin.Model:
-    if not path.is_file():
+    if not is_regular_file(path):
+        if path.exists():
+            raise ModelError(f"robot URDF {path}: not a regular file")
         raise ModelError(f"robot URDF not found: {path} (builtin models: {', '.join(BUILTIN_MODELS)})")
+    try:
+        check_inertials(read_regular(path, MAX_URDF_BYTES), path)
+    except OSError as exc:
+        raise ModelError(f"robot URDF {path}: cannot read: {exc.strerror or exc}") from None
     try:
         with _native_stderr() as parser_said:
             model = pin.buildModelFromUrdf(str(path))
