@@ -11,22 +11,25 @@ from __future__ import annotations
 import gc
 import io
 import math
+import mmap
 import queue
 import struct
 import threading
 import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import orjson
 import zstandard
+from google.protobuf.message import DecodeError
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message, Metadata, Schema, Statistics
-from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
+from mcap.stream_reader import CRCValidationError, get_chunk_data_stream
 
 from hilctl import __version__
 from hilctl.cycle_codec import (
@@ -96,6 +99,13 @@ FRAME_SCHEMA = _schema("hilctl.CanFrame", "One raw CAN frame, as sent or receive
 EXTRA_CHANNELS = {TIMING_TOPIC: ("hilctl.Timing", TIMING_SCHEMA), FRAMES_TOPIC: ("hilctl.CanFrame", FRAME_SCHEMA)}
 
 
+METADATA_CRC = "metadata_crc32"  # MCAP's metadata records have no CRC: a flipped bit would change the profile
+
+
+def metadata_crc(metadata: dict[str, str]) -> str:
+    return f"{zlib.crc32(orjson.dumps(metadata, option=orjson.OPT_SORT_KEYS)):08x}"
+
+
 class LogExists(LogError):
     """The log's name is taken (by another run, or by anything planted there): pick another."""
 
@@ -146,7 +156,11 @@ class RunLog:
             for topic in extra_topics:
                 name, data = EXTRA_CHANNELS[topic]
                 self._extra[topic] = [w.register_channel(topic, "json", w.register_schema(name, "jsonschema", data)), 0]
-            w.add_metadata(METADATA_NAME, dict(metadata))
+            w.add_metadata(METADATA_NAME, {**metadata, METADATA_CRC: metadata_crc(metadata)})
+            try:
+                self._file.flush()  # what the log is, on disk before the first cycle
+            except OSError:
+                pass  # a full disk: the writer thread meets the same error and reports it (close())
         except OSError as exc:
             if hasattr(self, "_file"):
                 self._file.close()
@@ -290,20 +304,34 @@ class LogData:
     complete: bool  # False when the file was cut short and recovered
     timing: dict[str, np.ndarray] = field(default_factory=dict)  # /hil/timing field -> (M,) array
     frames: int = 0  # /can/frames messages
+    damage: list[str] = field(default_factory=list)  # what was wrong with the file, beyond being cut short
+
+    @property
+    def warnings(self) -> list[str]:
+        """What a reader of the figures must be told: the log is not whole, or not as it was written."""
+        out = list(self.damage)
+        if not self.complete and not self.damage:
+            out.append(f"{self.path} was cut short; recovered {len(self.k)} cycles from its complete chunks")
+        return out
 
     def has_truth(self) -> bool:
         return all(name in self.fields for name in TRUTH_FIELDS)
 
 
-# What a torn file raises from inside the mcap reader. Narrow on purpose: bad message content
-# (ValueError, KeyError, TypeError from decoding) must be reported, not taken for a torn tail.
-_TORN = (McapError, struct.error, EOFError, CRCValidationError, UnicodeDecodeError, zstandard.ZstdError)
+# What a torn or damaged file raises from inside the mcap reader. Narrow on purpose: bad message content
+# (ValueError, KeyError, TypeError from decoding) must be reported, not taken for a torn tail. Absurd
+# lengths in a damaged record ask for memory that is not there.
+_TORN = (McapError, struct.error, EOFError, CRCValidationError, UnicodeDecodeError, zstandard.ZstdError,
+         MemoryError, OverflowError)
+MAX_CHUNK_BYTES = 128 * 1024 * 1024  # RunLog's chunks are 256 KB; a length past this is damage
 _RECORD, _CHANNEL_ID = struct.Struct("<BQ"), struct.Struct("<H")
 
 
 def _chunk_records(chunk: Chunk) -> list:
     """A chunk's records, messages as (channel id, payload); all or nothing. Not mcap's
     breakup_chunk: it builds Python objects per message (~12 µs each), too slow for 600k."""
+    if not 0 <= chunk.uncompressed_size <= MAX_CHUNK_BYTES:
+        raise McapError(f"a chunk claims {chunk.uncompressed_size} bytes")
     stream, size = get_chunk_data_stream(chunk, validate_crc=True)
     data, records, end = stream.read(size), [], 0
     while end < size:
@@ -336,6 +364,8 @@ class _Collector:
         self.fields: tuple[str, ...] = ()
         self.n, self.pending, self.blocks = 0, [], []
         self.expected: int | None = None  # /hil/cycle message count in the summary's statistics
+        self.damage: list[str] = []
+        self.skipped = 0  # damaged chunks left out
 
     def count(self) -> int:
         return len(self.pending) + sum(len(b[0]) for b in self.blocks)
@@ -375,6 +405,10 @@ class _Collector:
                 self.schema = self.schemas[rec.schema_id]
         elif isinstance(rec, Metadata) and rec.name == METADATA_NAME:
             self.metadata.update(rec.metadata)
+            crc = self.metadata.pop(METADATA_CRC, None)
+            if crc is not None and crc != metadata_crc(self.metadata):
+                self.damage.append("its metadata fails its checksum: the profile and settings it records may "
+                                   "not be the run's")
         elif isinstance(rec, Statistics):
             self.expected = rec.channel_message_counts.get(self.cycle_id, 0)
 
@@ -390,8 +424,9 @@ class _Collector:
         self.blocks.append(block)
 
 
-def _read_indexed(f, c: _Collector) -> None:
-    """The normal reader: the summary's chunk index, skipping message indexes (~3 µs a message)."""
+def _read_indexed(f, c: _Collector, size: int) -> None:
+    """The normal reader: the summary's chunk index, skipping message indexes (~3 µs a message). A chunk
+    that fails its CRC is left out and counted; the chunks after it are read all the same."""
     f.seek(0)  # make_reader checks the magic where the stream is
     reader = make_reader(f)
     summary = reader.get_summary()
@@ -400,15 +435,71 @@ def _read_indexed(f, c: _Collector) -> None:
     for rec in [*summary.schemas.values(), *summary.channels.values(), *reader.iter_metadata()]:
         c.record(rec)
     for index in sorted(summary.chunk_indexes, key=lambda i: i.chunk_start_offset):
-        f.seek(index.chunk_start_offset + 9)  # past opcode and length, as mcap's SeekingReader does
-        c.record(Chunk.read(ReadDataStream(f)))
+        start, length = index.chunk_start_offset, index.chunk_length
+        if not (0 < start and 9 < length <= MAX_CHUNK_BYTES and start + length <= size):
+            raise McapError("a chunk index points outside the file")
+        f.seek(start + 9)  # past opcode and length, as mcap's SeekingReader does
+        body = f.read(length - 9)
+        try:
+            c.record(Chunk.read(ReadDataStream(io.BytesIO(body))))
+        except _TORN:
+            c.skipped += 1
     c.record(summary.statistics)
-    if c.expected != c.count():
+    if c.expected != c.count() and not c.skipped:
         raise McapError(f"read {c.count()} cycles, the summary says {c.expected}")
 
 
+_PARSED = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.MESSAGE: Message, Opcode.CHUNK: Chunk,
+           Opcode.METADATA: Metadata}
+_KNOWN = set(range(Opcode.HEADER, Opcode.DATA_END + 1))
+
+
+def _scan(data, c: _Collector) -> bool:
+    """Record by record from the start, for a file without a usable summary (cut short, or damaged). A
+    chunk is parsed whole before any of its messages is kept; past a damaged record the scan resumes
+    at the next chunk that parses and passes its CRC, so one bad byte loses one chunk, not the rest.
+    Returns whether the records ran to the end of the data section."""
+    size, pos = len(data), len(_MAGIC)
+    while pos + 9 <= size:
+        opcode, length = _RECORD.unpack_from(data, pos)
+        end = pos + 9 + length
+        if opcode in (Opcode.DATA_END, Opcode.FOOTER):
+            return True
+        if opcode in _KNOWN and end <= size and (opcode != Opcode.CHUNK or length <= MAX_CHUNK_BYTES):
+            cls = _PARSED.get(opcode)
+            try:
+                if cls is not None:
+                    c.record(cls.read(ReadDataStream(io.BytesIO(data[pos + 9:end]))))
+                pos = end
+                continue
+            except _TORN:
+                pass
+        found = _next_chunk(data, pos + 1)
+        if found is None:
+            return False  # a torn tail (or damage with no intact chunk after it)
+        c.skipped += 1
+        pos = found
+    return False
+
+
+def _next_chunk(data, pos: int) -> int | None:
+    """The offset of the next chunk record that parses and passes its CRC, or None."""
+    size = len(data)
+    while (pos := data.find(bytes([Opcode.CHUNK]), pos)) >= 0 and pos + 9 <= size:
+        length = _RECORD.unpack_from(data, pos)[1]
+        if length <= min(MAX_CHUNK_BYTES, size - pos - 9):
+            try:
+                _chunk_records(Chunk.read(ReadDataStream(io.BytesIO(data[pos + 9:pos + 9 + length]))))
+                return pos
+            except _TORN:
+                pass
+        pos += 1
+    return None
+
+
 def read_log(path) -> LogData:
-    """Read a run log; a file cut short is recovered from its intact chunks (complete=False)."""
+    """Read a run log; a file cut short or damaged is recovered from its intact chunks (complete=False,
+    and LogData.warnings says what happened)."""
     path, gc_was_enabled, complete = Path(path), gc.isenabled(), False
     what = f"cannot read log {path}"
     gc.disable()  # millions of short-lived lists and floats would set off useless full collections
@@ -418,29 +509,24 @@ def read_log(path) -> LogData:
                 raise LogError(f"{what}: {'not an MCAP file' if f.tell() else 'file is empty'}")
             size = f.seek(0, 2)
             f.seek(size - len(_MAGIC))
+            ended = False
             if size >= 64 and f.read() == _MAGIC:  # a finished file ends with the magic too
                 try:
-                    _read_indexed(f, c := _Collector())
-                    complete = True
+                    _read_indexed(f, c := _Collector(), size)
+                    complete, ended = not c.skipped, True
                 except _TORN:
                     pass
-            if not complete:
-                # Record by record from the start. A chunk is parsed whole before any of its messages
-                # is kept, so stopping at the first error keeps every intact chunk, none of a torn one.
-                f.seek(0)
+            if not ended:
                 c = _Collector()
-                try:
-                    for rec in StreamReader(f, emit_chunks=True).records:
-                        c.record(rec)
-                except _TORN:
-                    pass
+                with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+                    ended = _scan(data, c)
             if c.cycle_id is None:
                 raise LogError(f"{what}: no {CYCLE_TOPIC} channel (not a hilctl log, or cut short early)")
             c.flush()
     except OSError as exc:
         raise LogError(f"{what}: {_reason(exc)}") from exc
-    except (ValueError, KeyError, TypeError, IndexError, AttributeError) as exc:  # see _TORN
-        raise LogError(f"{what}: malformed hilctl data ({type(exc).__name__}: {exc})") from exc
+    except (ValueError, KeyError, TypeError, IndexError, AttributeError, DecodeError, RecursionError) as exc:
+        raise LogError(f"{what}: malformed hilctl data ({type(exc).__name__}: {str(exc)[:200]})") from exc
     finally:
         if gc_was_enabled:
             gc.enable()
@@ -450,4 +536,10 @@ def read_log(path) -> LogData:
         order = np.argsort(k, kind="stable")
         k, t, fields = k[order], t[order], {f: a[order] for f, a in fields.items()}
     timing = {name: np.array([row.get(name, np.nan) for row in c.timing], float) for name in _TIMING_FIELDS}
-    return LogData(path, c.metadata, k, t, fields, c.events, complete, timing if c.timing else {}, c.frames)
+    damage = list(c.damage)
+    if c.skipped:
+        damage.append(f"{path} is damaged: {c.skipped} chunk{'s' if c.skipped > 1 else ''} failed to read and "
+                      f"{'were' if c.skipped > 1 else 'was'} left out; {len(k)} cycles recovered"
+                      + ("" if ended else ", and it was cut short"))
+    return LogData(path, c.metadata, k, t, fields, c.events, complete and not damage, timing if c.timing else {},
+                   c.frames, damage)

@@ -87,7 +87,9 @@ class BlockWriter:
         schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
         self._schemas.append(schema)
         self._stats.schema_count += 1
-        self._chunk += self._serialise(schema)
+        # In the data section, not in a chunk: a file cut before its first chunk is complete (a full disk,
+        # a kill in the first quarter second) still says what its channels are.
+        self._write_record(schema)
         return schema.id
 
     def register_channel(self, topic: str, message_encoding: str, schema_id: int,
@@ -96,7 +98,7 @@ class BlockWriter:
                           schema_id=schema_id, metadata=dict(metadata or {}))
         self._channels.append(channel)
         self._stats.channel_count += 1
-        self._chunk += self._serialise(channel)
+        self._write_record(channel)
         return channel.id
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:

@@ -15,7 +15,7 @@ from mcap.writer import Writer
 
 import hilctl.log
 from hilctl.errors import LogError
-from hilctl.log import CYCLE_FIELDS, TRUTH_FIELDS, RunLog, read_log
+from hilctl.log import CYCLE_FIELDS, TRUTH_FIELDS, RunLog, metadata_crc, read_log
 from hilctl.safeio import create_exclusive
 
 
@@ -105,7 +105,9 @@ def test_round_trip_through_mcap_reader(tmp_path, truth):
         {"t": 0.0, "kind": "start", "reason": "run started", "detail": f"{n} cycles"},
         {"t": n * DT, "kind": "stop", "reason": "completed", "detail": f"{n} cycles"},
     ]
-    assert [(m.name, m.metadata) for m in metadata] == [("hilctl", META)]
+    assert [m.name for m in metadata] == ["hilctl"]
+    assert metadata[0].metadata.pop("metadata_crc32") == metadata_crc(META)  # a flipped bit is found
+    assert metadata[0].metadata == META
 
     data = read_log(path)
     assert data.complete and data.has_truth() is truth and data.metadata == META
