@@ -5,16 +5,30 @@ Heavy modules (numpy, Pinocchio, mcap) are imported inside the commands so `hilc
 
 from __future__ import annotations
 
-import logging
+import os
 import signal
 import sys
-from pathlib import Path
 
-import typer
-from rich.console import Console
-from rich.table import Table
 
-from hilctl.errors import HilctlError
+def _interrupted_while_starting(signum, frame) -> None:
+    """Ctrl-C before main() runs (the imports take a few tenths of a second): nothing is open yet."""
+    os.write(2, b"hilctl: interrupted\n")
+    os._exit(130)
+
+
+if os.path.basename(sys.argv[0]) in ("hilctl", "__main__.py"):  # the program, not a library import
+    signal.signal(signal.SIGINT, _interrupted_while_starting)
+
+import functools  # noqa: E402
+import logging  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import typer  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+from hilctl.errors import HilctlError  # noqa: E402
+from hilctl.text import plain, shown  # noqa: E402
 
 app = typer.Typer(
     help="Trajectory-tracking experiments (EKF-ESO + NFTSMC) on a six-axis arm, simulated or over CAN.",
@@ -22,11 +36,41 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-console = Console()
-err_console = Console(stderr=True)
+# No emoji codes: text such as "loguniform:-1:1" must print as typed, not as a thumbs-down.
+console = Console(emoji=False)
+err_console = Console(stderr=True, emoji=False)
+INTERNAL_ERRORS_RAISE = "HILCTL_RAISE_INTERNAL_ERRORS"  # set by the test suite: an internal error fails it
+_signals = {"seen": None}  # the last interrupting signal, even one that a library swallowed
+
+
+def interruptible(command):
+    """A Ctrl-C anywhere in a command is one line and exit 130. Click would print an empty line and
+    "Aborted!" with exit 1; and a KeyboardInterrupt raised inside a finaliser (while the compiled kernels
+    load) is swallowed by Python, so the signal is also noted and acted on at the command's checkpoints."""
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        try:
+            result = command(*args, **kwargs)
+            checkpoint()
+            return result
+        except KeyboardInterrupt:
+            _say_interrupted()
+            raise typer.Exit(130) from None
+    return wrapper
+
+
+def checkpoint() -> None:
+    """Raise the interrupt that a library swallowed: nothing goes on after Ctrl-C."""
+    if _signals["seen"] is not None:
+        raise KeyboardInterrupt(_signals["seen"])
+
+
+def _say_interrupted() -> None:
+    err_console.print("hilctl: interrupted", markup=False, highlight=False)
 
 
 @app.command()
+@interruptible
 def run(
     profile: str = typer.Option("sim", "--profile", "-p", help="Profile name (see `hilctl profiles`) or a YAML path."),
     set_: list[str] | None = typer.Option(
@@ -64,6 +108,7 @@ def run(
         raise HilctlError(f"{lp.source}: --emulate, --interface and --channel need a CAN profile "
                           "(plant.kind: can), e.g. --profile canbus")
     experiments = [Experiment(lp, name, emulate, interface, channel) for name in lp.profile.controllers]
+    checkpoint()  # a Ctrl-C while the kernels loaded may have been swallowed: the run must not start
     writable_log_dir(lp)  # after every other check, so bad input leaves no folder; before the bus opens
     from hilctl.jit import cache_is_cold
 
@@ -72,13 +117,15 @@ def run(
     _stop_on(signal.SIGTERM, signal.SIGHUP)
     faulted, results = False, []
     for exp in experiments:
+        checkpoint()
         if exp.on_can:
             _preflight(exp, yes)
         with _progress_bar() as bar:
-            task = bar.add_task(f"{lp.source.stem} · {exp.controller}", total=exp.n_cycles, sim=0.0)
+            task = bar.add_task(f"{shown(lp.source.stem)} · {exp.controller}", total=exp.n_cycles, sim=0.0)
             result = exp.run(lambda k, task=task, dt=exp.dt: bar.update(task, completed=k, sim=k * dt))
         _print_summary(result)
         if result.outcome.interrupted:
+            _signals["seen"] = None  # handled: the run stopped and said so
             raise typer.Exit(130)
         faulted |= result.outcome.fault
         results.append(result)
@@ -108,7 +155,8 @@ def _stop_on(*signals: signal.Signals) -> None:
 
 
 def _terminate(signum, frame) -> None:
-    raise KeyboardInterrupt(signal.Signals(signum).name)
+    _signals["seen"] = signal.Signals(signum).name
+    raise KeyboardInterrupt(_signals["seen"])
 
 
 def _progress_bar():
@@ -153,10 +201,10 @@ def _print_summary(result) -> None:
     if result.outcome.timing is not None:
         console.print(timing_table(result))
     for note in result.notes:
-        console.print(f"[yellow]note: {note}[/yellow]", highlight=False)
-    console.print(f"log: [bold]{result.log_path}[/bold] ({result.outcome.cycles} cycles)")
+        console.print(f"[yellow]note: {shown(note)}[/yellow]", highlight=False, soft_wrap=True)
+    console.print(f"log: [bold]{shown(result.log_path)}[/bold] ({result.outcome.cycles} cycles)", soft_wrap=True)
     if result.outcome.fault:
-        err_console.print(f"[red]run stopped: {result.outcome.reason}[/red]", highlight=False)
+        err_console.print(f"[red]run stopped: {shown(result.outcome.reason)}[/red]", highlight=False, soft_wrap=True)
 
 
 def _load_report(path: Path, transient: float | None, band: float):
@@ -164,30 +212,52 @@ def _load_report(path: Path, transient: float | None, band: float):
     from hilctl.report import analyse
 
     log = read_log(path)
-    if not log.complete:
-        err_console.print(f"[yellow]warning: {path} was cut short; recovered {len(log.k)} cycles from its "
-                          "complete chunks[/yellow]", highlight=False, soft_wrap=True)
+    for warning in log.warnings:
+        err_console.print(f"hilctl: warning: {plain(warning)}", markup=False, highlight=False, soft_wrap=True)
     return log, analyse(log, transient, band)
+
+
+def finite_json(value):
+    """JSON has no NaN or Infinity (Python's json writes them, and strict readers refuse the file):
+    a number that is not finite is null, wherever it sits."""
+    if isinstance(value, float):
+        return value if value == value and value not in (float("inf"), float("-inf")) else None
+    if isinstance(value, dict):
+        return {k: finite_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_json(v) for v in value]
+    return value
 
 
 def _write_json(target: str, data: dict) -> None:
     import json
 
-    text = json.dumps(data, indent=2, ensure_ascii=False)
+    text = json.dumps(finite_json(data), indent=2, ensure_ascii=False, allow_nan=False, default=str)
     if target == "-":
-        print(text)
+        sys.stdout.write(text + "\n")
         return
     try:
         Path(target).parent.mkdir(parents=True, exist_ok=True)
         Path(target).write_text(text + "\n", encoding="utf-8")
     except OSError as exc:
-        raise HilctlError(f"cannot write {target}: {exc.strerror}") from None
-    console.print(f"metrics: [bold]{target}[/bold]")
+        raise HilctlError(f"cannot write {plain(target)}: {exc.strerror}") from None
+    console.print(f"metrics: [bold]{shown(target)}[/bold]", soft_wrap=True)
 
 
-def _print_figures(paths) -> None:
+def _figures(write, plot: Path, json_out: str | None) -> None:
+    """Write figures into `plot`; a folder that cannot be made or written is one line. With the JSON on
+    standard output, the line naming the figures goes to stderr, so the JSON stays valid."""
+    if plot.exists() and not plot.is_dir():
+        raise HilctlError(f"--plot {plain(plot)}: is a file, not a folder")
+    try:
+        paths = write()
+    except OSError as exc:
+        why = exc.strerror or str(exc)
+        raise HilctlError(f"--plot {plain(plot)}: cannot write figures there: {why}") from None
     if paths:
-        console.print(f"figures in [bold]{paths[0].parent}[/bold]: {', '.join(p.name for p in paths)}")
+        where = err_console if json_out == "-" else console
+        where.print(f"figures in [bold]{shown(paths[0].parent)}[/bold]: {shown(', '.join(p.name for p in paths))}",
+                    soft_wrap=True)
 
 
 TRANSIENT_HELP = "Start of the 'after the transient' figures in s (default: the run's profile, transient_s)."
@@ -197,6 +267,7 @@ PLOT_HELP = "Write PNG figures (tracking, error, torque, disturbance, error bars
 
 
 @app.command()
+@interruptible
 def report(
     log: Path = typer.Argument(..., help="A run log (.mcap) written by `hilctl run`, or a sweep's folder."),
     json_out: str | None = typer.Option(None, "--json", metavar="FILE", help=JSON_HELP),
@@ -229,7 +300,7 @@ def report(
     if plot is not None:
         from hilctl.plots import report_figures
 
-        _print_figures(report_figures(data, plot, rep.error_reference, rep.transient_s))
+        _figures(lambda: report_figures(data, plot, rep.error_reference, rep.transient_s), plot, json_out)
 
 
 def _report_sweep(folder: Path, metric: str, joint: str, json_out: str | None, plot: Path | None) -> None:
@@ -241,10 +312,11 @@ def _report_sweep(folder: Path, metric: str, joint: str, json_out: str | None, p
     if json_out is not None:
         _write_json(json_out, summary.to_json())
     if plot is not None:
-        _print_figures(figures(summary, plot))
+        _figures(lambda: figures(summary, plot), plot, json_out)
 
 
 @app.command()
+@interruptible
 def compare(
     logs: list[Path] = typer.Argument(..., help="Two or more run logs (.mcap)."),
     baseline: str | None = typer.Option(
@@ -273,8 +345,8 @@ def _show_comparison(datas, reports, baseline: str | None, json_out: str | None,
         matches = [i for i, r in enumerate(reports)
                    if baseline in (labels[i], r.label) or Path(baseline).resolve() == Path(r.path).resolve()]
         if len(matches) != 1:
-            raise HilctlError(f"--baseline {baseline}: matches {len(matches)} of the runs; give one of "
-                              f"{', '.join(labels)} or its log path")
+            raise HilctlError(f"--baseline {plain(baseline)}: matches {len(matches)} of the runs; give one of "
+                              f"{plain(', '.join(labels))} or its log path")
         index = matches[0]
     comp = compare_runs(reports, index)
     if json_out != "-":
@@ -285,10 +357,12 @@ def _show_comparison(datas, reports, baseline: str | None, json_out: str | None,
         from hilctl.plots import compare_figures
 
         runs = list(zip(comp.labels, datas, strict=True))
-        _print_figures(compare_figures(runs, plot, reports[0].error_reference, reports[0].transient_s))
+        _figures(lambda: compare_figures(runs, plot, reports[0].error_reference, reports[0].transient_s), plot,
+                 json_out)
 
 
 @app.command()
+@interruptible
 def sweep(
     sweep_file: Path | None = typer.Argument(None, help="A sweep file (YAML): profile, controllers, seeds, set, "
                                                         "grid, random. Options below add to it or replace it."),
@@ -340,10 +414,11 @@ def sweep(
     todo = len(plan_.points) - len(folder.finished)
     n_workers = min(workers or default_workers(), todo)
     where = f"Dask scheduler at {address}" if address else f"{backend} backend, {n_workers} workers"
-    console.print(f"sweep [bold]{folder.path}[/bold]: {len(plan_.points)} points"
+    console.print(f"sweep [bold]{shown(folder.path)}[/bold]: {len(plan_.points)} points"
                   + (f", {len(folder.finished)} already finished" if folder.finished else "")
                   + (f"; {where}" if todo else ": nothing left to run"), highlight=False)
     signal.signal(signal.SIGTERM, _terminate)
+    checkpoint()
     if todo == 0:
         console.print(summary_view(summarise(folder.path)))
         return
@@ -361,16 +436,19 @@ def sweep(
             outcome = run_sweep(plan_, folder, no_logs, backend, workers, address, done)
         except KeyboardInterrupt:
             bar.stop()
-            err_console.print(f"hilctl: sweep interrupted; the points finished are kept in {folder.path}: "
-                              "run the same command again to resume", highlight=False)
+            err_console.print(f"hilctl: sweep interrupted; the points finished are kept in {plain(folder.path)}: "
+                              "run the same command again to resume", markup=False, highlight=False, soft_wrap=True)
+            _signals["seen"] = None
             raise typer.Exit(130) from None
     console.print(f"{outcome.ran} points run ({outcome.faulted} stopped by a fault), {outcome.simulated_s:.1f} "
-                  f"simulated s in {outcome.wall_s:.1f} s wall; table: [bold]{folder.path / 'results.csv'}[/bold]",
-                  highlight=False)
+                  f"simulated s in {outcome.wall_s:.1f} s wall; "
+                  f"table: [bold]{shown(folder.path / 'results.csv')}[/bold]",
+                  highlight=False, soft_wrap=True)
     console.print(summary_view(summarise(folder.path)))
 
 
 @app.command()
+@interruptible
 def emulate(
     profile: str = typer.Option("canbus", "--profile", "-p", help="A CAN profile: its driver, IDs and arm."),
     set_: list[str] | None = typer.Option(None, "--set", metavar="KEY=VALUE", help="Override any profile key."),
@@ -388,23 +466,22 @@ def emulate(
     lp = load_profile(profile, set_ or [])
     _stop_on(signal.SIGTERM, signal.SIGHUP)
     with serve(lp, interface, channel) as server:
-        console.print(f"emulating {lp.profile.driver.name} arm of profile {lp.source.stem} on "
-                      f"{server.interface}:{server.channel} — Ctrl-C to stop", highlight=False)
+        console.print(plain(f"emulating {lp.profile.driver.name} arm of profile {lp.source.stem} on "
+                            f"{server.interface}:{server.channel} — Ctrl-C to stop"), markup=False, highlight=False)
         try:
             while True:
                 time.sleep(0.2)
         except KeyboardInterrupt:
+            _signals["seen"] = None  # the way this command ends
             console.print(f"stopped; handled {server.handled} frames, {server.errors} errors", highlight=False)
 
 
 @app.command()
+@interruptible
 def profiles() -> None:
     """List the profiles hilctl can find (./profiles first, then the ones it ships), one line each."""
-    from pathlib import Path
-
-    import yaml
-
-    from hilctl.profile import shipped_profiles
+    from hilctl.errors import ProfileError
+    from hilctl.profile import read_yaml_mapping, shipped_profiles
 
     found = dict(shipped_profiles())
     local = Path("profiles")
@@ -412,11 +489,12 @@ def profiles() -> None:
         found.update({p.stem: p for p in sorted(local.glob("*.yaml"))})
     table = Table(box=None, show_header=False)
     for name in sorted(found):
-        try:
-            description = (yaml.safe_load(found[name].read_text(encoding="utf-8")) or {}).get("description", "")
-        except (OSError, yaml.YAMLError, AttributeError):
-            description = "(unreadable)"
-        table.add_row(f"[bold]{name}[/bold]", str(description))
+        try:  # read as a profile is (a FIFO there must not hang the listing)
+            description = read_yaml_mapping(found[name]).get("description", "")
+        except ProfileError as exc:
+            description = f"(unreadable: {str(exc).removeprefix(str(found[name]) + ': ')})"
+        text = plain(description if isinstance(description, str) else repr(description))
+        table.add_row(f"[bold]{shown(name)}[/bold]", shown(text[:200] + ("…" if len(text) > 200 else "")))
     console.print(table)
 
 
@@ -438,14 +516,101 @@ def _log_to_stderr() -> None:
     logging.basicConfig(level=logging.WARNING, handlers=[handler], force=True)
 
 
+class _GuardedStream:
+    """stdout that never raises: a closed pipe (`| head`), /dev/full or a reader gone away must not end a
+    run or a report with a traceback (or, on a CAN run's progress bar, mid-run). The first failure is
+    kept and said once at the end, on stderr."""
+
+    def __init__(self, stream):
+        self._stream, self.failed = stream, None
+
+    def write(self, text: str) -> int:
+        if self.failed is None:
+            try:
+                return self._stream.write(text)
+            except (OSError, ValueError) as exc:
+                self.failed = exc
+        return len(text)
+
+    def flush(self) -> None:
+        if self.failed is None:
+            try:
+                self._stream.flush()
+            except (OSError, ValueError) as exc:
+                self.failed = exc
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+def _guard_output() -> _GuardedStream:
+    for stream in (sys.stdout, sys.stderr):
+        try:  # an ASCII-only locale: τ, ·, ≈ are replaced, never a UnicodeEncodeError after a run
+            stream.reconfigure(errors="backslashreplace")
+        except (AttributeError, ValueError, OSError):
+            pass
+    guarded = sys.stdout if isinstance(sys.stdout, _GuardedStream) else _GuardedStream(sys.stdout)
+    sys.stdout = guarded
+    return guarded
+
+
+def _on_sigint(signum, frame) -> None:
+    _signals["seen"] = "SIGINT"
+    raise KeyboardInterrupt("SIGINT")
+
+
+def _internal_error(exc: BaseException) -> int:
+    """One line for people and the traceback in a file for a bug report; HILCTL_RAISE_INTERNAL_ERRORS
+    (the test suite sets it) lets it through instead, so that no internal error passes a test."""
+    import tempfile
+    import time
+    import traceback
+
+    from hilctl.safeio import create_exclusive
+
+    if os.environ.get(INTERNAL_ERRORS_RAISE):
+        raise exc
+    path = Path(tempfile.gettempdir()) / f"hilctl-internal-error-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.txt"
+    try:
+        with create_exclusive(path, 0o600) as f:
+            f.write("".join(traceback.format_exception(exc)).encode("utf-8", "backslashreplace"))
+        where = f"details in {path}"
+    except OSError as write_exc:
+        where = f"no details saved ({path}: {write_exc.strerror})"
+    first = (str(exc).strip().splitlines() or [""])[0][:200]
+    err_console.print(plain(f"hilctl: internal error: {type(exc).__name__}" + (f": {first}" if first else "")
+                            + f", {where}"), markup=False, highlight=False, soft_wrap=True)
+    return 1
+
+
 def main() -> None:
     _log_to_stderr()
+    logging.captureWarnings(True)  # a library's warning is one line through the formatter, not raw
+    stdout = _guard_output()
+    signal.signal(signal.SIGINT, _on_sigint)
+    _signals["seen"] = None
+    code = 0
     try:
-        app()
+        app()  # Click's standalone mode: usage errors, typer.Exit and Abort end in SystemExit
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     except HilctlError as exc:
-        err_console.print(f"hilctl: error: {exc}", markup=False, highlight=False, soft_wrap=True)
-        sys.exit(exc.exit_code)
+        err_console.print(f"hilctl: error: {plain(exc)}", markup=False, highlight=False, soft_wrap=True)
+        code = exc.exit_code
     except KeyboardInterrupt:
         # A run in progress catches Ctrl-C itself and closes its log; this is Ctrl-C anywhere else.
-        err_console.print("hilctl: interrupted", highlight=False)
-        sys.exit(130)
+        _say_interrupted()
+        code = 130
+    except Exception as exc:
+        code = _internal_error(exc)
+    stdout.flush()
+    if stdout.failed is not None:
+        # Point fd 1 at /dev/null: the interpreter flushes stdout again when it exits.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.__stdout__.fileno())
+        os.close(devnull)
+        why = getattr(stdout.failed, "strerror", None) or str(stdout.failed)
+        err_console.print(f"hilctl: error: cannot write to standard output ({why}); what was printed there is "
+                          "lost", markup=False, highlight=False, soft_wrap=True)
+        code = code or 1
+    sys.exit(code)

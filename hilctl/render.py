@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 from rich.console import Group
-from rich.markup import escape
 from rich.table import Table
 from rich.text import Text
 
 from hilctl.report import METRICS, OBSERVER_METRICS, Comparison, RunReport
+from hilctl.text import plain, shown
 
 # How each metric is shown: (short label, scale, unit, decimals).
 SHOWN = {
@@ -46,7 +46,7 @@ def summary_table(result) -> Table:
     s = result.summary
     truth = "true" if result.with_truth else "measured"
     table = Table(
-        title=f"{result.profile_name} · {result.controller} (observer {result.observer}) · "
+        title=f"{shown(result.profile_name)} · {result.controller} (observer {result.observer}) · "
               f"{result.simulated_s:.2f} s in {result.wall_s:.2f} s wall",
         title_justify="left",
         caption=f"e = q_d − q ({truth} q); 'after' = t ≥ {result.transient_s:g} s",
@@ -58,7 +58,7 @@ def summary_table(result) -> Table:
     for i, name in enumerate(result.joint_names):
         after = s.mean_e_after[i]
         table.add_row(
-            f"{i + 1} {short_joint(name)}",
+            f"{i + 1} {shown(short_joint(name))}",
             f"{s.rms_e[i] * 1e3:.3f}",
             f"{s.max_e[i] * 1e3:.3f}",
             "—" if np.isnan(after) else f"{after * 1e3:.3f}",
@@ -74,7 +74,7 @@ def _metric_table(title: str, joints: list[str], values: dict[str, np.ndarray], 
     table.add_column("metric", no_wrap=True)
     table.add_column("unit")
     for i, name in enumerate(joints):
-        table.add_column(f"{i + 1}\n{short_joint(name)}", justify="right")
+        table.add_column(f"{i + 1}\n{shown(short_joint(name))}", justify="right")
     for m in metrics:
         label, _, unit, _ = SHOWN[m]
         table.add_row(label, unit, *(fmt(v, m) for v in values[m]))
@@ -96,12 +96,12 @@ def report_view(r: RunReport) -> Group:
     header.add_column(style="bold")
     header.add_column()
     rows = [
-        ("log", escape(r.path) + ("" if r.complete else "  [yellow](cut short: recovered)[/yellow]")),
-        ("profile", c.get("profile_name", "?")),
-        ("controller", f"{c.get('controller', '?')} (observer {c.get('observer', '?')})"),
-        ("plant", c.get("plant", "?")),
-        ("seed", c.get("seed", "?")),
-        ("duration", f"{c.get('duration_s', '?')} s at {c.get('rate_hz', '?')} Hz; {r.cycles} cycles logged"),
+        ("log", shown(r.path) + ("" if r.complete else "  [yellow](cut short: recovered)[/yellow]")),
+        ("profile", shown(c.get("profile_name", "?"))),
+        ("controller", shown(f"{c.get('controller', '?')} (observer {c.get('observer', '?')})")),
+        ("plant", shown(c.get("plant", "?"))),
+        ("seed", shown(c.get("seed", "?"))),
+        ("duration", shown(f"{c.get('duration_s', '?')} s at {c.get('rate_hz', '?')} Hz; {r.cycles} cycles logged")),
         ("errors", f"e = q_d − {r.error_reference} ({'true' if r.error_reference == 'q_true' else 'measured'}"
                    f" position); 'after' = t ≥ {r.transient_s:g} s; band ±{r.band_rad * 1e3:g} mrad"),
         ("timing", _timing_line(r.timing, c)),
@@ -117,8 +117,9 @@ def report_view(r: RunReport) -> Group:
         events.add_column(col)
     for e in r.events:
         style = "red" if e.get("kind") == "fault" else None
-        events.add_row(f"{e.get('t', 0.0):.3f}", *(escape(str(e.get(key, ""))) for key in ("kind", "reason", "detail")),
-                       style=style)
+        t = e.get("t")
+        events.add_row(f"{t:.3f}" if isinstance(t, (int, float)) else shown(t),
+                       *(shown(e.get(key, "")) for key in ("kind", "reason", "detail")), style=style)
     parts.append(events)
     return Group(*parts)
 
@@ -126,18 +127,18 @@ def report_view(r: RunReport) -> Group:
 def comparison_view(comp: Comparison, metrics=COMPARED) -> Group:
     """One table per metric: joints as rows, runs as columns, % improvement over the baseline."""
     joints = comp.runs[0].joint_names
-    parts = [Text(f"baseline: {comp.baseline}; improvement = (baseline − run) / baseline, "
+    parts = [Text(f"baseline: {plain(comp.baseline)}; improvement = (baseline − run) / baseline, "
                   "positive = better (lower)", style="dim")]
     for m in metrics:
         label, _, unit, _ = SHOWN[m]
         table = Table(title=f"{label} ({unit}) — {METRICS[m].split(' [')[0]}", title_justify="left")
         table.add_column("joint", no_wrap=True)
         for lab in comp.labels:
-            table.add_column(lab, justify="right")
+            table.add_column(shown(lab), justify="right")
             if lab != comp.baseline:
                 table.add_column("vs base", justify="right")
         for i, name in enumerate(joints):
-            row = [f"{i + 1} {short_joint(name)}"]
+            row = [f"{i + 1} {shown(short_joint(name))}"]
             for lab, run in zip(comp.labels, comp.runs, strict=True):
                 row.append(fmt(run.metrics[m][i], m))
                 if lab != comp.baseline:
@@ -156,9 +157,9 @@ def preflight_table(rows, session, load: float, profile) -> Table:
     for col in ("joint", "answers", "q (rad)", "within limits", "fault"):
         table.add_column(col)
     for i, r in enumerate(rows):
-        table.add_row(f"{i + 1} {short_joint(r.joint)}", "yes" if r.answered else "[red]no[/red]",
+        table.add_row(f"{i + 1} {shown(short_joint(r.joint))}", "yes" if r.answered else "[red]no[/red]",
                       "—" if not r.answered else f"{r.q:+.4f}",
-                      "yes" if r.within_limits else "[red]no[/red]", escape(r.fault or "none"))
+                      "yes" if r.within_limits else "[red]no[/red]", shown(r.fault or "none"))
     return table
 
 

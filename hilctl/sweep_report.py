@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 from rich.console import Group as RichGroup
-from rich.markup import escape
 from rich.table import Table
 from rich.text import Text
 
@@ -24,6 +23,7 @@ from hilctl.errors import HilctlError
 from hilctl.render import SHOWN, short_joint
 from hilctl.report import METRICS, OBSERVER_METRICS
 from hilctl.sweep import MANIFEST, TABLE, columns, read_manifest, read_rows
+from hilctl.text import plain, shown
 
 AGGREGATES = ("mean", "max")  # over joints; or a joint's number or name
 MAX_BOXES = 30  # more groups than this and the box plot pools each strategy's
@@ -189,27 +189,27 @@ def summary_view(s: SweepSummary) -> RichGroup:
         return "—" if not np.isfinite(x) else f"{x * scale:.{decimals}f}"
 
     total = m.get("points")
-    table = Table(title=f"sweep {m['sweep']} · {label} ({unit}), {_joint_text(s.joint)} · over seeds",
+    table = Table(title=f"sweep {shown(m['sweep'])} · {label} ({unit}), {_joint_text(s.joint)} · over seeds",
                   title_justify="left",
                   caption=f"{len(s.rows)} of {total} points finished; std: sample standard deviation; "
                           "worst: the largest (every metric is lower-is-better)", caption_justify="left")
     table.add_column("strategy", no_wrap=True)
     for p in s.params:
-        table.add_column(p, justify="right")
+        table.add_column(shown(p), justify="right")
     for head in ("seeds", "mean", "± std", "worst", "worst seed", "faults"):
         table.add_column(head, justify="right")
     best = s.best
     for g in s.groups:
-        table.add_row(g.controller, *(escape(g.params[p]) for p in s.params), str(len(g.seeds)), fmt(g.mean),
+        table.add_row(shown(g.controller), *(shown(g.params[p]) for p in s.params), str(len(g.seeds)), fmt(g.mean),
                       fmt(g.std), fmt(g.worst), "—" if g.worst_seed is None else str(g.worst_seed),
                       str(g.faults) if g.faults else "", style="bold" if g is best else None)
-    parts = [Text(f"{escape(str(s.folder))}: profile {m.get('profile')}, {', '.join(m['controllers'])}; "
-                  f"{len(m['seeds'])} seeds ({_seed_text(m['seeds'])})", style="dim"), table]
+    parts = [Text(plain(f"{s.folder}: profile {m.get('profile')}, {', '.join(map(str, m['controllers']))}; "
+                        f"{len(m['seeds'])} seeds ({_seed_text(m['seeds'])})"), style="dim"), table]
     if best is None:
         parts.append(Text("best point: none (every group has a fault or no completed run)"))
     else:
         where = ", ".join(f"{p}={best.params[p]}" for p in s.params)
-        parts.append(Text(f"best point: {best.controller}" + (f" at {where}" if where else "")
+        parts.append(Text(plain(f"best point: {best.controller}" + (f" at {where}" if where else ""))
                           + f": {label} {fmt(best.mean)} ± {fmt(best.std)} {unit}, worst {fmt(best.worst)}"))
     return RichGroup(*parts)
 

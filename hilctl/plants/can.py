@@ -60,6 +60,10 @@ def open_bus(interface: str, channel: str, bitrate: int, filters: list[dict] | N
         kwargs["bitrate"] = bitrate
     try:
         bus = can.Bus(**kwargs)
+    except NotImplementedError:  # python-can's answer to an interface name it does not know
+        known = ", ".join(sorted(getattr(can, "VALID_INTERFACES", ())))
+        raise BusError(f"cannot open CAN bus {interface}:{channel}: python-can has no interface {interface!r}"
+                       + (f" (known: {known})" if known else "")) from None
     except (OSError, can.CanError, ValueError, ImportError) as exc:
         hint = ""
         if isinstance(exc, OSError) and exc.errno == errno.EAFNOSUPPORT:
