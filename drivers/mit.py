@@ -83,6 +83,9 @@ _AK_FAULT_CODES = {
     "phaseunbalance": 6, "phasecurrentunbalance": 6,
 }
 _DAMIAO_GENERIC_FAULT, _AK_GENERIC_FAULT = 0xE, 2
+# The names `emulator.faults.motor_fault` may inject (normalised), checked before a rehearsal starts: a
+# misspelt name would otherwise be injected as the generic fault and the rehearsal test something else.
+INJECTABLE_FAULTS = frozenset(_DAMIAO_FAULT_CODES) | frozenset(_AK_FAULT_CODES)
 
 
 # --------------------------------------------------------------------------------------------- codec

@@ -107,7 +107,12 @@ def run(
     if lp.profile.plant.kind != "can" and (emulate or interface or channel):
         raise HilctlError(f"{lp.source}: --emulate, --interface and --channel need a CAN profile "
                           "(plant.kind: can), e.g. --profile canbus")
-    experiments = [Experiment(lp, name, emulate, interface, channel) for name in lp.profile.controllers]
+    try:
+        experiments = [Experiment(lp, name, emulate, interface, channel) for name in lp.profile.controllers]
+    except HilctlError as exc:
+        raise _blame_override(exc, lp) from None
+    if emulate:
+        _check_injected_faults(lp, experiments[0].host)
     checkpoint()  # a Ctrl-C while the kernels loaded may have been swallowed: the run must not start
     writable_log_dir(lp)  # after every other check, so bad input leaves no folder; before the bus opens
     from hilctl.jit import cache_is_cold
@@ -133,6 +138,36 @@ def run(
         _compare_after_run(results)
     if faulted:
         raise typer.Exit(1)
+
+
+def _blame_override(exc: HilctlError, lp) -> HilctlError:
+    """The driver names a bad driver.params key against the profile file; when a --set gave it, say so."""
+    prefix = f"{lp.source}: "
+    text = str(exc)
+    if not text.startswith(prefix):
+        return exc
+    for key, label in lp.overridden.items():
+        if key.startswith("driver.params") and text[len(prefix):].startswith(key):
+            return type(exc)(f"{label}: {text[len(prefix):]}")
+    return exc
+
+
+def _normalised(name: str) -> str:
+    return "".join(ch for ch in name.lower() if ch.isalnum())
+
+
+def _check_injected_faults(lp, host) -> None:
+    """A motor fault a rehearsal injects must be one its driver's emulated motor can report."""
+    known = getattr(sys.modules.get(type(host).__module__), "INJECTABLE_FAULTS", None)
+    if known is None:
+        return
+    for joint, (_, name) in lp.profile.emulator.faults.motor_fault.items():
+        if _normalised(name) not in known:
+            from hilctl.errors import ProfileError
+
+            raise ProfileError(f"{plain(lp.where('emulator.faults.motor_fault'))}: joint {joint}: unknown fault "
+                               f"{plain(repr(name))} for driver {lp.profile.driver.name}; known: "
+                               f"{', '.join(sorted(known))}")
 
 
 def _compare_after_run(results) -> None:
@@ -392,6 +427,7 @@ def sweep(
     address: str | None = typer.Option(None, "--address", help="Dask scheduler, e.g. tcp://10.0.0.5:8786."),
     out: Path | None = typer.Option(None, "--out", "-o", help="The sweep's folder (default: "
                                                               "<log.dir>/sweep-<profile>-<id>)."),
+    max_points: int = typer.Option(2000, "--max-points", min=1, help="Refuse a sweep of more points than this."),
 ) -> None:
     """Run a profile over a grid or random samples of its keys, each strategy and many seeds: one row per
     point in the folder's results.csv, written as points finish. Running the same sweep again skips the
@@ -400,7 +436,7 @@ def sweep(
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from hilctl.sweep import default_workers, open_folder, plan, run_sweep, spec_from
+    from hilctl.sweep import default_workers, estimate_s, open_folder, plan, run_sweep, spec_from
     from hilctl.sweep_report import summarise, summary_view
 
     if backend not in ("local", "dask"):
@@ -409,14 +445,16 @@ def sweep(
         raise HilctlError("--address needs --backend dask")
     spec = spec_from(sweep_file, profile, set_ or [], grid or [], random_ or [], samples, sample_seed, seeds,
                      controller, duration)
-    plan_ = plan(spec)
+    plan_ = plan(spec, max_points)
     folder = open_folder(plan_, out, no_logs)
     todo = len(plan_.points) - len(folder.finished)
     n_workers = min(workers or default_workers(), todo)
-    where = f"Dask scheduler at {address}" if address else f"{backend} backend, {n_workers} workers"
+    where = f"Dask scheduler at {plain(address)}" if address else f"{backend} backend, {n_workers} workers"
+    eta = estimate_s(plan_, todo, n_workers)
     console.print(f"sweep [bold]{shown(folder.path)}[/bold]: {len(plan_.points)} points"
                   + (f", {len(folder.finished)} already finished" if folder.finished else "")
-                  + (f"; {where}" if todo else ": nothing left to run"), highlight=False)
+                  + (f"; {where}; about {_duration_text(eta)} on an idle machine" if todo
+                     else ": nothing left to run"), highlight=False, soft_wrap=True)
     signal.signal(signal.SIGTERM, _terminate)
     checkpoint()
     if todo == 0:
@@ -445,6 +483,14 @@ def sweep(
                   f"table: [bold]{shown(folder.path / 'results.csv')}[/bold]",
                   highlight=False, soft_wrap=True)
     console.print(summary_view(summarise(folder.path)))
+
+
+def _duration_text(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
 
 
 @app.command()

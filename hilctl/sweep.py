@@ -308,11 +308,42 @@ def _combinations(spec: SweepSpec) -> list[dict[str, Any]]:
     return [{**g, **s} for g in grid for s in samples]
 
 
-def plan(spec: SweepSpec) -> Sweep:
+MAX_POINTS = 2000  # the default of --max-points: past it a sweep is refused before it is even planned
+# A point's wall time on one core, for the estimate printed at the start: measured on the 2-core
+# development machine (a 10 s, 1 kHz sim point in ≈ 2.3 s with its start-up).
+POINT_S, CYCLE_S = 0.3, 2e-4
+
+
+def count_points(spec: SweepSpec) -> int | None:
+    """The points a spec gives, from its axes alone (None while the profile's strategies are unknown)."""
+    combos = math.prod(len(v) for v in spec.grid.values()) * (spec.samples if spec.random else 1)
+    if spec.controllers is None:
+        return None
+    return combos * len(spec.controllers) * (len(spec.seeds) if spec.seeds is not None else 1)
+
+
+def estimate_s(sweep: Sweep, todo: int, workers: int) -> float:
+    """Wall time of the points left to run, roughly (see POINT_S, CYCLE_S)."""
+    p = sweep.points[0].profile
+    per_point = POINT_S + CYCLE_S * p["duration_s"] * p["rate_hz"]
+    return per_point * math.ceil(todo / max(1, workers))
+
+
+def _refuse_if_large(n: int, max_points: int, spec: SweepSpec) -> None:
+    del spec
+    if n > max_points:
+        raise ProfileError(f"the sweep has {n:,} points, over the limit of {max_points:,} (--max-points): "
+                           "sweep fewer values or seeds, or raise the limit if you mean it")
+
+
+def plan(spec: SweepSpec, max_points: int = MAX_POINTS) -> Sweep:
     """Expand and check every point before anything runs: an unknown key, a bad value or two points
     that are the same run is a ProfileError naming the option or the file and key."""
     from hilctl.experiment import Experiment
 
+    # Before expanding: each combination loads a profile and builds a robot, and 10⁴ of them take minutes.
+    combos = math.prod(len(v) for v in spec.grid.values()) * (spec.samples if spec.random else 1)
+    _refuse_if_large(count_points(spec) or combos * (len(spec.seeds) if spec.seeds else 1), max_points, spec)
     overlap = sorted(set(spec.grid) & set(spec.random))
     if overlap:
         raise ProfileError(f"{spec.labels[overlap[0]]}: {overlap[0]} is both on the grid and random")
@@ -344,6 +375,7 @@ def plan(spec: SweepSpec) -> Sweep:
     lp = resolved_combos[0]
     seeds = spec.seeds if spec.seeds is not None else [lp.profile.seed]
     controllers = list(lp.profile.controllers)  # the same for every combination: controllers is not swept
+    _refuse_if_large(len(resolved_combos) * len(controllers) * len(seeds), max_points, spec)
     # Points in the order a table reads best: strategy, then each axis, then seed.
     for controller in controllers:
         for lp in resolved_combos:
@@ -614,6 +646,14 @@ def read_manifest(folder: Path) -> dict:
         raise HilctlError(f"{folder}: not a readable sweep folder ({exc})") from None
     if not isinstance(data, dict) or not {"sweep", "params", "joints", "controllers"} <= set(data):
         raise HilctlError(f"{folder / MANIFEST}: not a hilctl sweep manifest")
+    lists = {"params": str, "joints": str, "controllers": str, "seeds": int}
+    for key, kind in lists.items():
+        value = data.get(key, [])
+        if not isinstance(value, list) or not all(isinstance(v, kind) and not isinstance(v, bool) for v in value):
+            raise HilctlError(f"{folder / MANIFEST}: {key} is not a list of {kind.__name__}s: not a hilctl sweep "
+                              "manifest, or a damaged one")
+    if not data["joints"] or not isinstance(data["sweep"], (str, int)):
+        raise HilctlError(f"{folder / MANIFEST}: damaged (no joints, or no sweep id)")
     return data
 
 
@@ -823,7 +863,13 @@ def _run_dask(tasks: list[Task], workers: int | None, address: str | None,
         cluster = None
     else:
         n = min(workers or default_workers(), len(tasks))
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+        # Quiet, and no dashboard: Dask's scheduler logs at INFO into hilctl's stderr handler (dozens of
+        # lines), and always starts an HTTP server, by default on port 8787; here on an ephemeral port of
+        # the loopback interface, serving only its health routes.
+        for name in ("distributed", "bokeh", "tornado"):
+            logging.getLogger(name).setLevel(logging.ERROR)
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
                                silence_logs=logging.ERROR)
         client = Client(cluster)
         client.wait_for_workers(n)

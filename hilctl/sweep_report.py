@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,7 @@ from rich.text import Text
 from hilctl.errors import HilctlError
 from hilctl.render import SHOWN, short_joint
 from hilctl.report import METRICS, OBSERVER_METRICS
-from hilctl.sweep import MANIFEST, TABLE, columns, read_manifest, read_rows
+from hilctl.sweep import MANIFEST, POINTS, TABLE, columns, read_manifest, read_rows
 from hilctl.text import plain, shown
 
 AGGREGATES = ("mean", "max")  # over joints; or a joint's number or name
@@ -70,6 +70,7 @@ class SweepSummary:
     joint: str  # "mean", "max" or a joint's name
     rows: list[dict[str, str]]
     groups: list[GroupStats]
+    ignored: dict[str, int] = field(default_factory=dict)  # rows left out: duplicated, unknown, malformed
 
     @property
     def best(self) -> GroupStats | None:
@@ -90,6 +91,7 @@ class SweepSummary:
         return {"sweep": str(self.folder), "id": self.manifest["sweep"], "points": self.manifest.get("points"),
                 "finished": len(self.rows), "metric": self.metric, "description": _describe_metric(self.metric),
                 "joint": self.joint, "params": self.params, "groups": [g.to_json() for g in self.groups],
+                "ignored_rows": self.ignored,
                 "best": None if best is None else best.to_json()}
 
 
@@ -148,7 +150,8 @@ def summarise(folder: Path, metric: str = "mean_abs_e_after", joint: str = "mean
     joints = list(manifest["joints"])
     joint = _joint_choice(joint, joints)
     header = columns(list(manifest["params"]), len(joints))
-    rows = [dict(zip(header, r, strict=True)) for r in read_rows(folder / TABLE, header)]
+    rows, ignored = _usable_rows(folder, manifest, [dict(zip(header, r, strict=True))
+                                                    for r in read_rows(folder / TABLE, header)])
     if not rows:
         raise HilctlError(f"{folder / TABLE}: no finished points yet (run the sweep, or resume it)")
     order = {c: i for i, c in enumerate(manifest["controllers"])}
@@ -167,7 +170,34 @@ def summarise(folder: Path, metric: str = "mean_abs_e_after", joint: str = "mean
                                                     *(_sort_key(g.params[p]) for p in params)))
     rows.sort(key=lambda r: (order.get(r["controller"], len(order)), *(_sort_key(r[p]) for p in params),
                              int(r["seed"])))
-    return SweepSummary(folder, manifest, metric, joint, rows, groups)
+    return SweepSummary(folder, manifest, metric, joint, rows, groups, ignored)
+
+
+def _usable_rows(folder: Path, manifest: dict, rows: list[dict[str, str]]) -> tuple[list[dict[str, str]], dict]:
+    """The rows that count: each point once (a table appended to twice, by hand or by two sweeps of old,
+    repeats rows), a point of this sweep (points/ID.yaml; a strategy it ran), and cells that parse."""
+    known = {p.stem for p in (folder / POINTS).glob("*.yaml")} if (folder / POINTS).is_dir() else None
+    controllers = set(manifest["controllers"])
+    metric_keys = [k for k in (rows[0] if rows else {}) if "." in k and k.split(".")[0] in {**METRICS,
+                                                                                               **OBSERVER_METRICS}]
+    kept, seen, ignored = [], set(), {"duplicated": 0, "unknown": 0, "malformed": 0}
+    for r in rows:
+        if r["point"] in seen:
+            ignored["duplicated"] += 1
+            continue
+        if (known is not None and r["point"] not in known) or r["controller"] not in controllers:
+            ignored["unknown"] += 1
+            continue
+        try:
+            int(r["seed"])
+            for k in metric_keys:
+                float(r[k])
+        except ValueError:
+            ignored["malformed"] += 1
+            continue
+        seen.add(r["point"])
+        kept.append(r)
+    return kept, {k: v for k, v in ignored.items() if v}
 
 
 # --- the table for people ---------------------------------------------------------------------------
@@ -191,8 +221,10 @@ def summary_view(s: SweepSummary) -> RichGroup:
     total = m.get("points")
     table = Table(title=f"sweep {shown(m['sweep'])} · {label} ({unit}), {_joint_text(s.joint)} · over seeds",
                   title_justify="left",
-                  caption=f"{len(s.rows)} of {total} points finished; std: sample standard deviation; "
-                          "worst: the largest (every metric is lower-is-better)", caption_justify="left")
+                  caption=f"{len(s.rows)} of {shown(total)} points finished"
+                          + "".join(f", {n} {why} rows ignored" for why, n in s.ignored.items())
+                          + "; std: sample standard deviation; worst: the largest (every metric is lower-is-better)",
+                  caption_justify="left")
     table.add_column("strategy", no_wrap=True)
     for p in s.params:
         table.add_column(shown(p), justify="right")
