@@ -40,7 +40,7 @@ app = typer.Typer(
 console = Console(emoji=False)
 err_console = Console(stderr=True, emoji=False)
 INTERNAL_ERRORS_RAISE = "HILCTL_RAISE_INTERNAL_ERRORS"  # set by the test suite: an internal error fails it
-_signals = {"seen": None}  # the last interrupting signal, even one that a library swallowed
+_signals = {"seen": None, "said": False}  # the last interrupting signal (even one a library swallowed); told?
 
 
 def interruptible(command):
@@ -66,7 +66,9 @@ def checkpoint() -> None:
 
 
 def _say_interrupted() -> None:
-    err_console.print("hilctl: interrupted", markup=False, highlight=False)
+    if not _signals["said"]:
+        _signals["said"] = True
+        err_console.print("hilctl: interrupted", markup=False, highlight=False)
 
 
 @app.command()
@@ -130,7 +132,7 @@ def run(
             result = exp.run(lambda k, task=task, dt=exp.dt: bar.update(task, completed=k, sim=k * dt))
         _print_summary(result)
         if result.outcome.interrupted:
-            _signals["seen"] = None  # handled: the run stopped and said so
+            _signals["seen"], _signals["said"] = None, True  # handled: the run stopped and said so
             raise typer.Exit(130)
         faulted |= result.outcome.fault
         results.append(result)
@@ -476,7 +478,7 @@ def sweep(
             bar.stop()
             err_console.print(f"hilctl: sweep interrupted; the points finished are kept in {plain(folder.path)}: "
                               "run the same command again to resume", markup=False, highlight=False, soft_wrap=True)
-            _signals["seen"] = None
+            _signals["seen"], _signals["said"] = None, True
             raise typer.Exit(130) from None
     console.print(f"{outcome.ran} points run ({outcome.faulted} stopped by a fault), {outcome.simulated_s:.1f} "
                   f"simulated s in {outcome.wall_s:.1f} s wall; "
@@ -634,12 +636,14 @@ def main() -> None:
     logging.captureWarnings(True)  # a library's warning is one line through the formatter, not raw
     stdout = _guard_output()
     signal.signal(signal.SIGINT, _on_sigint)
-    _signals["seen"] = None
+    _signals["seen"], _signals["said"] = None, False
     code = 0
     try:
         app()  # Click's standalone mode: usage errors, typer.Exit and Abort end in SystemExit
     except SystemExit as exc:
         code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        if code == 130:
+            _say_interrupted()  # Typer turns a Ctrl-C while it parses into a silent exit 130
     except HilctlError as exc:
         err_console.print(f"hilctl: error: {plain(exc)}", markup=False, highlight=False, soft_wrap=True)
         code = exc.exit_code
@@ -649,6 +653,9 @@ def main() -> None:
         code = 130
     except Exception as exc:
         code = _internal_error(exc)
+    # From here on a Ctrl-C is noted, not raised: an exception in the last flushes, or in the interpreter's
+    # shutdown, would be a traceback and an exit by the signal (-2) after work that is done.
+    signal.signal(signal.SIGINT, lambda signum, frame: _signals.update(seen="SIGINT"))
     stdout.flush()
     if stdout.failed is not None:
         # Point fd 1 at /dev/null: the interpreter flushes stdout again when it exits.
@@ -659,4 +666,9 @@ def main() -> None:
         err_console.print(f"hilctl: error: cannot write to standard output ({why}); what was printed there is "
                           "lost", markup=False, highlight=False, soft_wrap=True)
         code = code or 1
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    if _signals["seen"] is not None and code in (0, 130):
+        _say_interrupted()
+        code = 130
     sys.exit(code)
