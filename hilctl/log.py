@@ -447,6 +447,35 @@ def _read_indexed(f, c: _Collector, size: int) -> None:
     c.record(summary.statistics)
     if c.expected != c.count() and not c.skipped:
         raise McapError(f"read {c.count()} cycles, the summary says {c.expected}")
+    if not c.skipped and not _data_crc_matches(f, size):
+        # Every chunk passed its own CRC: the damage is in a record outside them (a channel's description,
+        # a schema, a message index), which nothing else checks.
+        c.damage.append("its data section fails its checksum: a record outside the chunks (a channel or schema "
+                        "description) may be damaged")
+
+
+def _data_crc_matches(f, size: int) -> bool:
+    """The DataEnd record's CRC of everything before it (0: not computed by the writer)."""
+    f.seek(size - len(_MAGIC) - 29)  # the footer: opcode, length, summary start and offset, CRC
+    footer = f.read(29)
+    start = int.from_bytes(footer[9:17], "little") if len(footer) == 29 and footer[0] == Opcode.FOOTER else 0
+    if not 13 <= start <= size:
+        return True
+    f.seek(start - 13)
+    head = f.read(13)
+    if len(head) != 13 or head[0] != Opcode.DATA_END:
+        return True  # another layout: nothing to check against
+    expected = int.from_bytes(head[9:13], "little")
+    if expected == 0:
+        return True
+    f.seek(0)
+    crc, left = 0, start - 13
+    while left > 0:
+        block = f.read(min(left, 1 << 24))
+        if not block:
+            return False
+        crc, left = zlib.crc32(block, crc), left - len(block)
+    return crc == expected
 
 
 _PARSED = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.MESSAGE: Message, Opcode.CHUNK: Chunk,
