@@ -368,4 +368,7 @@ def _log_if_wide(ax, values: np.ndarray) -> None:
 
 
 def is_sweep(path: Path) -> bool:
-    return path.is_dir() and (path / MANIFEST).is_file()
+    try:
+        return path.is_dir() and (path / MANIFEST).is_file()
+    except (OSError, ValueError):  # a name too long, a NUL: not a folder; the log reader says why
+        return False

@@ -74,10 +74,18 @@ values = st.one_of(scalars, st.lists(numbers, max_size=8), st.lists(scalars, max
 DEFAULTS = Profile().model_dump(mode="json")
 
 
-def near_default(key: str):
-    default = DEFAULTS
+def _default(key: str):
+    value = DEFAULTS
     for part in key.split("."):
-        default = default.get(part) if isinstance(default, dict) else None
+        value = value.get(part) if isinstance(value, dict) else None
+    return value
+
+
+FLOAT_KEYS = [k for k in KEYS if isinstance(_default(k), float)]
+
+
+def near_default(key: str):
+    default = _default(key)
     if isinstance(default, bool) or default is None:
         return plausible
     if isinstance(default, (int, float)):
@@ -107,8 +115,14 @@ def profiles(draw) -> tuple[str, str]:
                                                                             "ctc-pd"]))]}
     done = []
     for _ in range(draw(st.sampled_from([0, 1, 1, 1, 2, 2, 3]))):
-        kind = draw(st.sampled_from(["key"] * 4 + ["plausible"] * 8 + ["unknown", "section", "extends"]))
-        if kind == "key":
+        kind = draw(st.sampled_from(["key"] * 4 + ["plausible"] * 8 + ["non-finite"] * 2 + ["unknown", "section",
+                                                                                            "extends"]))
+        if kind == "non-finite":  # a float key that would otherwise be valid
+            key = draw(st.sampled_from(FLOAT_KEYS))
+            value = draw(st.sampled_from([float("nan"), float("inf"), float("-inf")]))
+            if draw(st.booleans()):
+                value = [0.1] * (N - 1) + [value]
+        elif kind == "key":
             key, value = draw(st.sampled_from(KEYS)), draw(values)
         elif kind == "plausible":  # the default's type, scaled: runs start, some fault, a few go past a limit
             key = draw(st.sampled_from(KEYS))
@@ -129,7 +143,17 @@ def profiles(draw) -> tuple[str, str]:
         text = text.replace("  ", "\t", 1)
     elif garble == "bytes":
         text = text + draw(st.sampled_from(["\n: :\n", "\n- [\n", "\nrate_hz: 5\n", "\n&a [*a]\n"]))
-    return text, "; ".join(done) + f"; text {garble}"
+    return text, "; ".join(done) + f"; text {garble}", _non_finite(data) and garble == "none"
+
+
+def _non_finite(value) -> bool:
+    if isinstance(value, float):
+        return not np.isfinite(value)
+    if isinstance(value, dict):
+        return any(_non_finite(v) for v in value.values())
+    if isinstance(value, list):
+        return any(_non_finite(v) for v in value)
+    return False
 
 
 @pytest.fixture(scope="module")
@@ -141,11 +165,13 @@ def fuzz_dir():
 @FUZZ
 @given(case=profiles())
 def test_generated_profiles_keep_the_output_contract(fuzz_dir, case):
-    text, what = case
+    text, what, non_finite = case
     (fuzz_dir / "fuzz.yaml").write_text(text, encoding="utf-8")
     call = invoke("run", "-p", "fuzz.yaml", "--duration", "0.01", "--set", f"log.dir={fuzz_dir / 'logs'}",
                   cwd=fuzz_dir)
     check_contract(call, f"{what}\n{text}")
+    if non_finite:  # NaN or ±inf anywhere: refused as input (exit 2), never a run that faults (exit 1)
+        assert call.code == 2, f"{what}\n{call.err}"
     if call.code == 2:
         assert "fuzz.yaml" in call.err or "--set" in call.err or "URDF" in call.err, call.err
 
