@@ -317,18 +317,13 @@ class _FillsUp:
 
 
 def test_a_full_log_destination_stops_a_can_run_safely(tmp_path, monkeypatch):
-    """The log's disk fills mid-run (the test hook: hilctl.log's open gives a file with 120 kB of room): the
-    loop sees the writer's failure, stops the run and disables every motor; the error says so (the log cannot)
-    and exits 1 like any fault; the log is readable up to the failure."""
-    import builtins
-
+    """The log's disk fills mid-run (the test hook: hilctl.log's create_exclusive gives a file with 120 kB of
+    room): the loop sees the writer's failure, stops the run and disables every motor; the error says so (the
+    log cannot) and exits 1 like any fault; the log is readable up to the failure."""
     import hilctl.log
 
-    def open_(path, mode="r", *args, **kwargs):
-        f = builtins.open(path, mode, *args, **kwargs)
-        return _FillsUp(f, 120_000) if "w" in mode else f
-
-    monkeypatch.setattr(hilctl.log, "open", open_, raising=False)
+    create = hilctl.log.create_exclusive
+    monkeypatch.setattr(hilctl.log, "create_exclusive", lambda path: _FillsUp(create(path), 120_000))
     exp = emulated(tmp_path, "canbus", duration=10.0)
     with pytest.raises(RunLogFailed) as info:
         exp.run()
