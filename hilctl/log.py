@@ -478,6 +478,19 @@ def _data_crc_matches(f, size: int) -> bool:
     return crc == expected
 
 
+def _summary_channels(f, size: int) -> list:
+    """The summary's schemas and channels, if the file has a readable summary: the scan below reads the
+    data section's copies too, but one of those may be the damaged record."""
+    if size < 64:
+        return []
+    try:
+        f.seek(0)
+        summary = make_reader(f).get_summary()
+    except (*_TORN, ValueError, KeyError, TypeError, IndexError):
+        return []
+    return [] if summary is None else [*summary.schemas.values(), *summary.channels.values()]
+
+
 _PARSED = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.MESSAGE: Message, Opcode.CHUNK: Chunk,
            Opcode.METADATA: Metadata}
 _KNOWN = set(range(Opcode.HEADER, Opcode.DATA_END + 1))
@@ -547,6 +560,8 @@ def read_log(path) -> LogData:
                     pass
             if not ended:
                 c = _Collector()
+                for rec in _summary_channels(f, size):  # a damaged channel record need not lose the file
+                    c.record(rec)
                 with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
                     ended = _scan(data, c)
             if c.cycle_id is None:
@@ -566,6 +581,9 @@ def read_log(path) -> LogData:
         k, t, fields = k[order], t[order], {f: a[order] for f, a in fields.items()}
     timing = {name: np.array([row.get(name, np.nan) for row in c.timing], float) for name in _TIMING_FIELDS}
     damage = list(c.damage)
+    if ended and not complete and not c.skipped:  # the records ran to the end: only the summary was bad
+        damage.append(f"{path}: its summary (the index at its end) is damaged; its {len(k)} cycles were read "
+                      "record by record")
     if c.skipped:
         damage.append(f"{path} is damaged: {c.skipped} chunk{'s' if c.skipped > 1 else ''} failed to read and "
                       f"{'were' if c.skipped > 1 else 'was'} left out; {len(k)} cycles recovered"
