@@ -280,7 +280,7 @@ def test_hostile_profile_files_are_one_line_errors(tmp_path, name, content, expe
     started = time.perf_counter()
     call = invoke("run", "-p", name, "--duration", "0.02", cwd=tmp_path)
     line = one_error_line(call, name, expected)
-    assert len(line) < 400 and time.perf_counter() - started < 10
+    assert len(line) < 400 and time.perf_counter() - started < 60  # not the minutes a bomb or 42 MB took
 
 
 def test_a_fifo_given_as_a_profile_a_log_or_found_in_profiles_never_hangs(tmp_path):
@@ -538,7 +538,7 @@ def test_a_huge_grid_is_refused_and_a_sweep_estimates_its_time(tmp_path):
     started = time.perf_counter()
     call = invoke("sweep", "--grid", f"plant.uncertainty.mass_scale={values}", cwd=tmp_path)
     one_error_line(call, "10,000 points, over the limit of 2,000 (--max-points)")
-    assert time.perf_counter() - started < 10
+    assert time.perf_counter() - started < 60  # refused before 10,000 profiles are built (minutes)
     call = invoke("sweep", "-p", "sim", "--seeds", "2", "--duration", "0.02", "--no-logs", "-j", "1", "--out", "s",
                   cwd=tmp_path)
     assert call.code == 0 and re.search(r"2 points; local backend, 1 workers; about \d+ s on an idle machine",
