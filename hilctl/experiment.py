@@ -186,19 +186,26 @@ class Experiment:
         if self.on_can:
             metadata |= {"bus": f"{self.session.interface}:{self.session.channel}", "driver": p.driver.name,
                          "bus_load": f"{self.bus_load:.3f}", "emulated": str(self.emulate).lower()}
+        log = None
         try:
-            for _ in range(100):
-                path = log_path or log_path_for(self.log_dir, lp.source.stem, self.controller, now)
-                try:
-                    log = log_type(path, self.robot.n, self.plant.has_truth, metadata, lossless=not self.on_can,
-                                   extra_topics=(TIMING_TOPIC, FRAMES_TOPIC) if self.on_can else ())
-                    break
-                except LogExists:
-                    if log_path is not None:
-                        raise
-            else:
-                raise LogError(f"cannot write a log in {self.log_dir}: 100 names in a row were taken")
-        except BaseException:
+            with signals_held():  # a Ctrl-C waits until the log exists whole, then ends it below
+                for _ in range(100):
+                    path = log_path or log_path_for(self.log_dir, lp.source.stem, self.controller, now)
+                    try:
+                        log = log_type(path, self.robot.n, self.plant.has_truth, metadata, lossless=not self.on_can,
+                                       extra_topics=(TIMING_TOPIC, FRAMES_TOPIC) if self.on_can else ())
+                        break
+                    except LogExists:
+                        if log_path is not None:
+                            raise
+                else:
+                    raise LogError(f"cannot write a log in {self.log_dir}: 100 names in a row were taken")
+        except BaseException as exc:
+            if log is not None:  # created, and the interrupt came with it: a whole log that says so
+                with signals_held():
+                    why = f"interrupted ({exc or 'Ctrl-C'})" if isinstance(exc, KeyboardInterrupt) else "not started"
+                    log.event(0.0, "stop", f"{why} before the run started", "0 cycles")
+                    close_log(log, None)
             self.close()  # nothing was enabled yet; release the bus and the emulated arm
             raise
         notes: list[str] = []

@@ -195,6 +195,24 @@ def test_a_ctrl_c_swallowed_while_the_kernels_load_still_exits_130(tmp_path, mon
     assert not (tmp_path / "logs").exists() or not logs_in(tmp_path / "logs")
 
 
+def test_a_ctrl_c_while_the_log_is_created_leaves_a_whole_log(tmp_path, monkeypatch):
+    """Between a log's creation and the run's start a Ctrl-C (or a sweep's SIGTERM to its workers) left a
+    file with a header only: now the log is finished, with a stop event saying so."""
+    class InterruptedLog(RunLog):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            signal.raise_signal(signal.SIGINT)
+
+    monkeypatch.setattr(hilctl.experiment, "RunLog", InterruptedLog)
+    monkeypatch.setattr(hilctl.experiment.Experiment.run, "__defaults__", (None, None, InterruptedLog))
+    call = invoke(*FAST, cwd=tmp_path)
+    assert call.code == 130 and call.err_lines == ["hilctl: interrupted"], call
+    (path,) = logs_in(tmp_path / "logs")
+    log = read_log(path)
+    assert log.complete and len(log.k) == 0
+    assert [(e["kind"], e["reason"]) for e in log.events] == [("stop", "interrupted (SIGINT) before the run started")]
+
+
 def interpreter_start_s() -> float:
     started = time.perf_counter()
     subprocess.run([sys.executable, "-c", "pass"], check=True)
