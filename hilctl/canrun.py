@@ -24,19 +24,33 @@ from hilctl.model import Robot
 from hilctl.plants.can import BusError, CanPlant, CanTransport, check_bus_load, open_bus
 from hilctl.profile import LoadedProfile
 from hilctl.socketcand import DEFAULT_PORT, SocketcandServerBus
+from hilctl.text import plain
 
 _virtual_channels = itertools.count(1)
 
 
-def make_driver(lp: LoadedProfile, n: int) -> drivers.Driver:
+def driver_info(lp: LoadedProfile) -> drivers.DriverInfo:
     try:
-        info = drivers.load(lp.profile.driver.name)
+        return drivers.load(lp.profile.driver.name)
     except drivers.DriverError as exc:
         raise ProfileError(f"{lp.where('driver.name')}: {exc}") from None
+
+
+def param_error(lp: LoadedProfile, exc: drivers.DriverError) -> ProfileError:
+    """A driver's error names its driver.params key: blame the --set that gave it, else the profile file."""
+    text = str(exc)
+    for key, label in lp.overridden.items():
+        if key.startswith("driver.params") and text.startswith(key):
+            return ProfileError(f"{label}: {text}")
+    return ProfileError(f"{lp.source}: {text}")
+
+
+def make_driver(lp: LoadedProfile, n: int) -> drivers.Driver:
+    info = driver_info(lp)
     try:
         return info.driver(dict(lp.profile.driver.params), n)
     except drivers.DriverError as exc:  # the joint count is the robot's: say so, it may be the mismatch
-        raise ProfileError(f"{lp.source}: {exc}; robot.urdf {lp.profile.robot.urdf!r} has {n} joints") from None
+        raise ProfileError(f"{param_error(lp, exc)}; robot.urdf {lp.profile.robot.urdf!r} has {n} joints") from None
 
 
 def reply_timeout(lp: LoadedProfile, host: drivers.Driver) -> float:
@@ -69,6 +83,12 @@ def injected_faults(lp: LoadedProfile, n: int) -> InjectedFaults:
         if bad:  # a fault that silently never happens would make a rehearsal pass that should fail
             raise ProfileError(f"{lp.where(f'emulator.faults.{key}')}: joint {bad[0]} does not exist "
                                f"(joints are numbered 1 to {n})")
+    known = driver_info(lp).injectable_faults
+    for joint, (_, name) in f.motor_fault.items():
+        if known is not None and "".join(ch for ch in name.lower() if ch.isalnum()) not in known:
+            raise ProfileError(f"{plain(lp.where('emulator.faults.motor_fault'))}: joint {joint}: unknown fault "
+                               f"{plain(repr(name))} for driver {lp.profile.driver.name}; known: "
+                               f"{', '.join(sorted(known))}")
     return InjectedFaults(
         silent={j - 1: t for j, t in f.silent.items()},
         malformed={j - 1: t for j, t in f.malformed.items()},
@@ -96,7 +116,7 @@ class ServedArm:
                  port: int = DEFAULT_PORT, clock: Callable[[], float] = time.monotonic):
         p = lp.profile
         self.robot = robot = load_robot(lp)
-        info = drivers.load(p.driver.name)
+        info = driver_info(lp)
         if info.device is None:
             raise HilctlError(f"driver {info.name!r} has no emulated device")
         self.interface, self.channel = interface or "lockstep", channel
@@ -105,7 +125,7 @@ class ServedArm:
             device = info.device(dict(p.driver.params), robot.n)
             host_view = info.driver(dict(p.driver.params), robot.n)  # tells the joints of replies apart
         except drivers.DriverError as exc:
-            raise ProfileError(f"{lp.source}: {exc}") from None
+            raise param_error(lp, exc) from None
         physics = make_plant(lp, robot, 1.0 / p.emulator.physics_rate_hz)
         self.arm = EmulatedArm(physics, p.emulator.watchdog_s, injected_faults(lp, robot.n), clock)
         self.bus = None

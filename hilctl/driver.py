@@ -174,6 +174,7 @@ class DriverInfo:
     driver: type[Driver]
     device: type[Device] | None
     source: str = field(default="")
+    injectable_faults: frozenset[str] | None = None  # motor-fault names the emulated device reports, normalised
 
 
 def available() -> dict[str, metadata.EntryPoint]:
@@ -187,4 +188,5 @@ def load(name: str) -> DriverInfo:
         known = ", ".join(sorted(points)) or "none installed"
         raise DriverError(f"unknown driver {name!r}; known drivers: {known}")
     module = points[name].load()
-    return DriverInfo(name, module.DRIVER, getattr(module, "DEVICE", None), points[name].value)
+    return DriverInfo(name, module.DRIVER, getattr(module, "DEVICE", None), points[name].value,
+                      getattr(module, "INJECTABLE_FAULTS", None))

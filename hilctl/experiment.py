@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import os
 import platform
 import sys
 import tempfile
@@ -23,7 +24,7 @@ from hilctl.canrun import EMULATE_MODES, CanSession, bus_load, injected_faults, 
 from hilctl.clock import RealTimeClock, SimClock, tune_for_realtime, untune
 from hilctl.errors import HilctlError, LogError, ProfileError, RunLogFailed
 from hilctl.lockstep import LockstepClock, SteppedTime
-from hilctl.log import FRAMES_TOPIC, TIMING_TOPIC, RunLog
+from hilctl.log import FRAMES_TOPIC, TIMING_TOPIC, LogExists, RunLog
 from hilctl.loop import LoopOutcome, LoopParts, compile_kernels, run_loop, signals_held
 from hilctl.model import Robot
 from hilctl.profile import LoadedProfile
@@ -53,9 +54,11 @@ class RunResult:
 
 
 def log_path_for(log_dir: Path, profile_name: str, controller: str, now: datetime) -> Path:
-    stem = f"{now:%Y%m%d-%H%M%S}-{profile_name}-{controller}"
+    """The first free time-stamped name. Only a guess: RunLog creates the file exclusively, and the
+    loser of a race for a name asks again (the winner's file now takes that name)."""
+    stem = f"{now:%Y%m%d-%H%M%S}-{profile_name[:120]}-{controller}"  # a name must fit NAME_MAX
     path, i = log_dir / f"{stem}.mcap", 2
-    while path.exists():
+    while os.path.lexists(path):  # a dangling link counts as taken: it is never written through
         path, i = log_dir / f"{stem}-{i}.mcap", i + 1
     return path
 
@@ -186,17 +189,33 @@ class Experiment:
             if self.session.needs_consent and not self.consented:
                 self.close()
                 raise HilctlError("torque on a real bus needs the preflight and consent first (hilctl run)")
-        path = log_path or log_path_for(self.log_dir, lp.source.stem, self.controller, datetime.now(timezone.utc))
+        now = datetime.now(timezone.utc)
         started = time.perf_counter()
         metadata = run_metadata(lp, self.controller, self.observer_kind, self.robot, self.tau_max)
         if self.on_can:
             metadata |= {"bus": self.session.describe(), "driver": p.driver.name,
                          "bus_load": f"{self.bus_load:.3f}", "emulated": str(bool(self.emulate)).lower(),
                          "emulator": self.emulate or "none"}
+        log = None
         try:
-            log = log_type(path, self.robot.n, self.plant.has_truth, metadata, lossless=not self.on_can,
-                         extra_topics=(TIMING_TOPIC, FRAMES_TOPIC) if self.on_can else ())
-        except BaseException:
+            with signals_held():  # a Ctrl-C waits until the log exists whole, then ends it below
+                for _ in range(100):
+                    path = log_path or log_path_for(self.log_dir, lp.source.stem, self.controller, now)
+                    try:
+                        log = log_type(path, self.robot.n, self.plant.has_truth, metadata, lossless=not self.on_can,
+                                       extra_topics=(TIMING_TOPIC, FRAMES_TOPIC) if self.on_can else ())
+                        break
+                    except LogExists:
+                        if log_path is not None:
+                            raise
+                else:
+                    raise LogError(f"cannot write a log in {self.log_dir}: 100 names in a row were taken")
+        except BaseException as exc:
+            if log is not None:  # created, and the interrupt came with it: a whole log that says so
+                with signals_held():
+                    why = f"interrupted ({exc or 'Ctrl-C'})" if isinstance(exc, KeyboardInterrupt) else "not started"
+                    log.event(0.0, "stop", f"{why} before the run started", "0 cycles")
+                    close_log(log, None)
             self.close()  # nothing was enabled yet; release the bus and the emulated arm
             raise
         notes: list[str] = []
@@ -206,9 +225,10 @@ class Experiment:
         try:
             if self.on_can:
                 self.session.transport.sink = lambda t, d, m: log.record(FRAMES_TOPIC, t, frame_record(t, d, m))
-            if realtime:
+
+            def tune() -> None:
                 helpers = self.session.realtime_threads() + tuple(filter(None, [log.writer_thread()]))
-                notes = tune_for_realtime(p.realtime.priority, p.realtime.cpu, helpers)
+                notes.extend(tune_for_realtime(p.realtime.priority, p.realtime.cpu, helpers))
                 for note in notes:
                     log.event(0.0, "info", "real-time", note)
                 if p.realtime.gc_freeze:
@@ -216,9 +236,11 @@ class Experiment:
                     gc.freeze()
                     gc.disable()
                 # Python hands the GIL between threads every 5 ms by default: longer than a period. The
-                # bus reader (and an in-process emulated arm) must get it within a fraction of one.
+                # bus reader and the log writer must give it back within a fraction of one.
                 sys.setswitchinterval(GIL_SWITCH_S)
-            outcome = run_loop(LoopParts(log=log, plant=self.plant, **self.parts), progress)
+
+            outcome = run_loop(LoopParts(log=log, plant=self.plant, **self.parts), progress,
+                               prepare=tune if realtime else None)
         finally:
             with signals_held():  # a Ctrl-C now would leave the log unfinished
                 if realtime:

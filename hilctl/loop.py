@@ -50,7 +50,9 @@ class LoopOutcome:
 
 
 def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
-             progress_every: int = 100) -> LoopOutcome:
+             progress_every: int = 100, prepare: Callable[[], None] | None = None) -> LoopOutcome:
+    """prepare: set-up just before the bring-up (real-time tuning), inside the loop's guard, so that a
+    Ctrl-C during it ends the run like one at any later moment."""
     plant, obs, ctrl, shaper, sup = parts.plant, parts.observer, parts.controller, parts.shaper, parts.supervisor
     traj, clock, log, stats = parts.trajectory, parts.clock, parts.log, parts.stats
     truth = getattr(plant, "has_truth", False)
@@ -65,6 +67,8 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
     timing = Timing(parts.n_cycles) if realtime else None
     overruns = 0
     try:  # from here on torque may be enabled: every way out goes through plant.stop()
+        if prepare is not None:
+            prepare()
         y = plant.start()
         obs.reset(y)
         shaper.reset()

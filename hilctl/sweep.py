@@ -45,7 +45,15 @@ from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
 from hilctl.errors import HilctlError, ProfileError
 from hilctl.log import EVENT_KINDS, TIMING_TOPIC, LogData
 from hilctl.model import BUILTIN_MODELS
-from hilctl.profile import LoadedProfile, Profile, Section, load_profile, parse_override, read_yaml_mapping
+from hilctl.profile import (
+    LoadedProfile,
+    Profile,
+    Section,
+    load_profile,
+    load_yaml,
+    parse_override,
+    read_yaml_mapping,
+)
 from hilctl.report import METRICS, OBSERVER_METRICS
 
 MANIFEST, TABLE, TIMING, POINTS, LOGS = "sweep.yaml", "results.csv", "timing.csv", "points", "logs"
@@ -103,8 +111,10 @@ def parse_grid(text: str) -> tuple[str, list]:
     if not sep or not key.strip():
         raise ProfileError(f"{label}: expected KEY=V1,V2,…, e.g. --grid observer.eso.omega0=8,20,50")
     try:
-        values = yaml.safe_load(f"[{raw}]")
-    except yaml.YAMLError:
+        values = load_yaml(f"[{raw}]", label)
+    except ProfileError as exc:
+        if "malformed YAML" not in str(exc):
+            raise
         raise ProfileError(f"{label}: malformed value list (values are YAML, separated by commas)") from None
     if not values:
         raise ProfileError(f"{label}: empty value list")
@@ -298,11 +308,42 @@ def _combinations(spec: SweepSpec) -> list[dict[str, Any]]:
     return [{**g, **s} for g in grid for s in samples]
 
 
-def plan(spec: SweepSpec) -> Sweep:
+MAX_POINTS = 2000  # the default of --max-points: past it a sweep is refused before it is even planned
+# A point's wall time on one core, for the estimate printed at the start: measured on the 2-core
+# development machine (a 10 s, 1 kHz sim point in ≈ 2.3 s with its start-up).
+POINT_S, CYCLE_S = 0.3, 2e-4
+
+
+def count_points(spec: SweepSpec) -> int | None:
+    """The points a spec gives, from its axes alone (None while the profile's strategies are unknown)."""
+    combos = math.prod(len(v) for v in spec.grid.values()) * (spec.samples if spec.random else 1)
+    if spec.controllers is None:
+        return None
+    return combos * len(spec.controllers) * (len(spec.seeds) if spec.seeds is not None else 1)
+
+
+def estimate_s(sweep: Sweep, todo: int, workers: int) -> float:
+    """Wall time of the points left to run, roughly (see POINT_S, CYCLE_S)."""
+    p = sweep.points[0].profile
+    per_point = POINT_S + CYCLE_S * p["duration_s"] * p["rate_hz"]
+    return per_point * math.ceil(todo / max(1, workers))
+
+
+def _refuse_if_large(n: int, max_points: int, spec: SweepSpec) -> None:
+    del spec
+    if n > max_points:
+        raise ProfileError(f"the sweep has {n:,} points, over the limit of {max_points:,} (--max-points): "
+                           "sweep fewer values or seeds, or raise the limit if you mean it")
+
+
+def plan(spec: SweepSpec, max_points: int = MAX_POINTS) -> Sweep:
     """Expand and check every point before anything runs: an unknown key, a bad value or two points
     that are the same run is a ProfileError naming the option or the file and key."""
     from hilctl.experiment import Experiment
 
+    # Before expanding: each combination loads a profile and builds a robot, and 10⁴ of them take minutes.
+    combos = math.prod(len(v) for v in spec.grid.values()) * (spec.samples if spec.random else 1)
+    _refuse_if_large(count_points(spec) or combos * (len(spec.seeds) if spec.seeds else 1), max_points, spec)
     overlap = sorted(set(spec.grid) & set(spec.random))
     if overlap:
         raise ProfileError(f"{spec.labels[overlap[0]]}: {overlap[0]} is both on the grid and random")
@@ -334,6 +375,7 @@ def plan(spec: SweepSpec) -> Sweep:
     lp = resolved_combos[0]
     seeds = spec.seeds if spec.seeds is not None else [lp.profile.seed]
     controllers = list(lp.profile.controllers)  # the same for every combination: controllers is not swept
+    _refuse_if_large(len(resolved_combos) * len(controllers) * len(seeds), max_points, spec)
     # Points in the order a table reads best: strategy, then each axis, then seed.
     for controller in controllers:
         for lp in resolved_combos:
@@ -519,6 +561,9 @@ def run_point(task: Task) -> PointResult:
         if task.log_path is None:
             result = exp.run(log_path=Path(f"{point.id}.mcap"), log_type=MemoryLog)
         else:
+            # A log left by an interrupted run of this point is replaced (the sweep holds the folder's lock;
+            # RunLog creates files exclusively and would refuse it).
+            Path(task.log_path).unlink(missing_ok=True)
             result = exp.run(log_path=Path(task.log_path))
     finally:
         _worker["running"] = False
@@ -541,6 +586,35 @@ class Folder:
     path: Path
     finished: dict[str, list[str]]  # point id → its row, from an earlier (interrupted) run of the sweep
     header: list[str]
+    lock: Any = None  # the open lock file: the folder is this process's until it exits or closes it
+
+
+LOCK = ".lock"
+
+
+def lock_folder(path: Path):
+    """An exclusive lock on the sweep's folder, held as long as the returned file stays open (the kernel
+    drops it when the process ends, however it ends). A second sweep on the folder would run the same
+    points again and rewrite the logs the first is writing: it is refused instead."""
+    import fcntl
+
+    try:
+        fd = os.open(path / LOCK, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+    except OSError as exc:
+        raise HilctlError(f"cannot lock the sweep folder {path}: {exc.strerror}") from None
+    lock = os.fdopen(fd, "r+")
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = lock.read(100).strip()
+        lock.close()
+        raise HilctlError(f"{path}: another sweep is running in this folder" + (f" ({holder})" if holder else "")
+                          + "; wait for it to finish, or choose another --out") from None
+    lock.seek(0)
+    lock.truncate()
+    lock.write(f"process {os.getpid()} on {socket.gethostname()}\n")
+    lock.flush()
+    return lock
 
 
 def _manifest(sweep: Sweep, no_logs: bool) -> dict:
@@ -567,13 +641,19 @@ def _manifest(sweep: Sweep, no_logs: bool) -> dict:
 
 def read_manifest(folder: Path) -> dict:
     try:
-        data = yaml.safe_load((folder / MANIFEST).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise HilctlError(f"{folder}: not a sweep folder (no readable {MANIFEST}: {exc.strerror})") from None
-    except yaml.YAMLError:
-        raise HilctlError(f"{folder / MANIFEST}: malformed YAML") from None
+        data = read_yaml_mapping(folder / MANIFEST, "a sweep manifest")
+    except ProfileError as exc:
+        raise HilctlError(f"{folder}: not a readable sweep folder ({exc})") from None
     if not isinstance(data, dict) or not {"sweep", "params", "joints", "controllers"} <= set(data):
         raise HilctlError(f"{folder / MANIFEST}: not a hilctl sweep manifest")
+    lists = {"params": str, "joints": str, "controllers": str, "seeds": int}
+    for key, kind in lists.items():
+        value = data.get(key, [])
+        if not isinstance(value, list) or not all(isinstance(v, kind) and not isinstance(v, bool) for v in value):
+            raise HilctlError(f"{folder / MANIFEST}: {key} is not a list of {kind.__name__}s: not a hilctl sweep "
+                              "manifest, or a damaged one")
+    if not data["joints"] or not isinstance(data["sweep"], (str, int)):
+        raise HilctlError(f"{folder / MANIFEST}: damaged (no joints, or no sweep id)")
     return data
 
 
@@ -614,8 +694,26 @@ def open_folder(sweep: Sweep, path: Path | None, no_logs: bool) -> Folder:
         if other["sweep"] != sweep.id:
             raise HilctlError(f"{path} holds another sweep ({other['sweep']}, {other.get('points')} points); "
                               f"this one is {sweep.id}: choose another --out")
-    elif path.exists() and any(path.iterdir()):
+    elif path.exists() and any(p.name != LOCK for p in path.iterdir()):
         raise HilctlError(f"{path} exists and is not a sweep folder: choose another --out")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise HilctlError(f"cannot write the sweep folder {path}: {exc.strerror}") from None
+    lock = lock_folder(path)
+    try:
+        return _open_locked(sweep, path, no_logs, header, lock)
+    except BaseException:
+        lock.close()
+        raise
+
+
+def _open_locked(sweep: Sweep, path: Path, no_logs: bool, header: list[str], lock) -> Folder:
+    if (path / MANIFEST).exists():  # again, under the lock: a sweep that started meanwhile wrote its own
+        other = read_manifest(path)
+        if other["sweep"] != sweep.id:
+            raise HilctlError(f"{path} holds another sweep ({other['sweep']}, {other.get('points')} points); "
+                              f"this one is {sweep.id}: choose another --out")
     try:
         (path / POINTS).mkdir(parents=True, exist_ok=True)
         manifest = _manifest(sweep, no_logs)
@@ -636,7 +734,7 @@ def open_folder(sweep: Sweep, path: Path | None, no_logs: bool) -> Folder:
         _write_table(path / TABLE, header, sorted(finished.values(), key=lambda r: known[r[0]].index))
     except OSError as exc:
         raise HilctlError(f"cannot write the sweep folder {path}: {exc.strerror}") from None
-    return Folder(path, finished, header)
+    return Folder(path, finished, header, lock)
 
 
 # --- running a sweep ------------------------------------------------------------------------------
@@ -765,7 +863,13 @@ def _run_dask(tasks: list[Task], workers: int | None, address: str | None,
         cluster = None
     else:
         n = min(workers or default_workers(), len(tasks))
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+        # Quiet, and no dashboard: Dask's scheduler logs at INFO into hilctl's stderr handler (dozens of
+        # lines), and always starts an HTTP server, by default on port 8787; here on an ephemeral port of
+        # the loopback interface, serving only its health routes.
+        for name in ("distributed", "bokeh", "tornado"):
+            logging.getLogger(name).setLevel(logging.ERROR)
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
                                silence_logs=logging.ERROR)
         client = Client(cluster)
         client.wait_for_workers(n)
