@@ -425,7 +425,8 @@ def test_after_sigkill_report_recovers_the_log(tmp_path, profile):
     assert f"was cut short; recovered {recovered['cycles']} cycles" in report.stderr
     assert recovered["complete"] is False and recovered["cycles"] > 0
     log = read_log(path)
-    assert len(log.k) == recovered["cycles"] and [e["kind"] for e in log.events][:1] == ["start"]
+    # (info events may come first: what real-time tuning could not do, e.g. SCHED_FIFO without privileges)
+    assert len(log.k) == recovered["cycles"] and [e["kind"] for e in log.events if e["kind"] != "info"][:1] == ["start"]
 
 
 def test_a_ctrl_c_during_the_stop_sequence_waits_until_the_motors_are_disabled(tmp_path, monkeypatch):
