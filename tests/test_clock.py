@@ -150,3 +150,50 @@ def test_a_stalled_loop_stops_the_run_before_the_stale_command_goes_out(tmp_path
     zero_torque = "7fff7ff0000007ff"  # p and v mid-range, kp = kd = 0, τ mid-range (0 N·m)
     assert [f["data"] for f in after] == [zero_torque] * 6 + ["fffffffffffffffd"] * 6, after
     assert {f["id"] for f in after} == {1, 2, 3, 4, 5, 6}
+
+
+def test_a_stopped_hilctl_run_resumes_into_the_stop_sequence(tmp_path):
+    """`hilctl run --emulate` frozen with SIGSTOP for 2 s (the emulated arm, in its own process, goes on;
+    its motors' watchdog is set out of the way, so what stops them is hilctl): on SIGCONT the next cycle is
+    a stall fault before its exchange, the stop sequence disables every motor, and no command computed
+    before the freeze is sent after it. The run waits for its log to hold a chunk of cycles (readiness),
+    and the 2 s are the stimulus, not a wait."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    import mcap.reader
+    import orjson
+
+    from hilctl.log import read_log
+
+    sets = ["rate_hz=100", "bus.reply_timeout_s=null", "safety.max_stale_cycles=10", "emulator.watchdog_s=10",
+            f"log.dir={tmp_path}"]
+    proc = subprocess.Popen([str(Path(sys.executable).with_name("hilctl")), "run", "-p", "canbus", "--emulate",
+                             "--yes", "--duration", "60", *[a for s in sets for a in ("--set", s)]],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and proc.poll() is None:
+        logs = list(tmp_path.glob("*.mcap"))
+        if logs and logs[0].stat().st_size > 200_000:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.communicate()
+    os.kill(proc.pid, signal.SIGSTOP)
+    time.sleep(2.0)
+    os.kill(proc.pid, signal.SIGCONT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1 and "the loop stalled" in err and "Traceback" not in err, err
+    (path,) = tmp_path.glob("*.mcap")
+    log = read_log(path)
+    assert log.complete and "the loop stalled" in next(e for e in log.events if e["kind"] == "fault")["reason"]
+    with open(path, "rb") as f:
+        frames = [orjson.loads(m.data) for _, _, m in mcap.reader.make_reader(f).iter_messages(topics=["/can/frames"])]
+    # After the last logged cycle's own exchange (its frames come a fraction of a period after its time):
+    after = [f for f in frames if f["dir"] == "tx" and f["t"] > log.t[-1] + 0.5 / 100]
+    zero_torque, disable = "7fff7ff0000007ff", "fffffffffffffffd"
+    assert {f["data"] for f in after} <= {zero_torque, disable}, after
+    assert {f["id"] for f in after if f["data"] == disable} == {1, 2, 3, 4, 5, 6}
