@@ -70,18 +70,21 @@ class RealTimeClock:
         self.lateness = perf() - target
 
 
-def tune_for_realtime(priority: int, cpu: int | None, helper_threads: tuple[int, ...] = ()) -> list[str]:
+def tune_for_realtime(priority: int, cpu: int | None, helper_threads: tuple[int, ...] = (),
+                      background_threads: tuple[int, ...] = ()) -> list[str]:
     """SCHED_FIFO at a modest priority and CPU affinity where permitted; what could not be done, in
     words (an unprivileged user gets a working loop with more jitter, not an error). helper_threads
     (native ids, e.g. the bus reader) get the same priority, else the loop would wait on a thread the
-    scheduler ranks below it."""
+    scheduler ranks below it. background_threads (the log writer) get one less: ordinary processes
+    cannot deschedule them while they hold the interpreter's lock the loop needs, and they never keep a
+    core from the loop or from an emulated arm."""
     import os
 
     notes = []
-    for tid in helper_threads:
-        if priority > 0:
+    for threads, prio in ((helper_threads, priority), (background_threads, max(1, priority - 1))):
+        for tid in threads if priority > 0 else ():
             try:
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
             except (AttributeError, OSError):
                 pass  # reported below for the loop itself, which fails the same way
     if cpu is not None:

@@ -14,6 +14,7 @@ stepped clock, so that what a test checks cannot depend on the machine's speed.
 
 from __future__ import annotations
 
+import gc
 import heapq
 import itertools
 import math
@@ -289,6 +290,10 @@ def serve(server: EmulatorServer, bus: can.BusABC, stop: threading.Event, idle_s
     replies when due, and integrates the physics between frames (the arm's clock is the wall clock)."""
     arm = server.arm
     flush = getattr(bus, "flush_tx", lambda: None)  # a bus that queues what is sent (socketcand's server)
+    # What is allocated by now (NumPy, Pinocchio, the compiled kernels: most of the heap) is never scanned
+    # again: a full collection over it held replies back by ~10 ms, three cycles of silence at 400 Hz.
+    gc.collect()
+    gc.freeze()
     while not stop.is_set():
         wake = min(arm.next_step_at(), server.next_due())
         msg = bus.recv(timeout=min(max(0.0, wake - arm.clock()), idle_s))

@@ -170,8 +170,10 @@ def _child(truth_fd: int) -> int:
 
     threading.Thread(target=watch_parent, daemon=True).start()
     # The arm stands in for motors with controllers of their own: it must not wait behind the host's
-    # real-time loop for a core. It sleeps between frames and physics steps, so it cannot starve others.
-    tune_for_realtime(lp.profile.realtime.priority, None)
+    # real-time threads for a core, so it runs one priority above them. It sleeps between frames and
+    # physics steps, so it cannot starve anything.
+    priority = lp.profile.realtime.priority
+    tune_for_realtime(min(99, priority + 1) if priority else 0, None)
     served.arm.start()
     answer({"ready": True, "interface": served.interface, "channel": served.channel,
             "host": served.host, "port": served.port})

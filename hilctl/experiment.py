@@ -227,8 +227,8 @@ class Experiment:
                 self.session.transport.sink = lambda t, d, m: log.record(FRAMES_TOPIC, t, frame_record(t, d, m))
 
             def tune() -> None:
-                helpers = self.session.realtime_threads() + tuple(filter(None, [log.writer_thread()]))
-                notes.extend(tune_for_realtime(p.realtime.priority, p.realtime.cpu, helpers))
+                notes.extend(tune_for_realtime(p.realtime.priority, p.realtime.cpu, self.session.realtime_threads(),
+                                               tuple(filter(None, [log.writer_thread()]))))
                 for note in notes:
                     log.event(0.0, "info", "real-time", note)
                 if p.realtime.gc_freeze:
