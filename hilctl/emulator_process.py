@@ -55,13 +55,17 @@ class TruthBoard:
         a[0] += 1
 
     def read(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The latest sample; NaN if none could be read whole (a writer killed mid-write must not hang
+        the loop that asks: a write takes microseconds, these tries some tens of milliseconds)."""
         a, n = self._a, self.n
-        while True:
+        for _ in range(100_000):
             seq = a[0]
             if seq % 2 == 0:
                 copy = a[1:].copy()
                 if a[0] == seq:
                     return copy[:n], copy[n:2 * n], copy[2 * n:]
+        nan = np.full(n, np.nan)
+        return nan, nan.copy(), nan.copy()
 
 
 class EmulatorProcess:

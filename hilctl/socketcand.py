@@ -84,8 +84,10 @@ class SocketcandServerBus(can.BusABC):
             for sock in readable:
                 if sock is self._listener:
                     self._accept()
-                else:
-                    self._read(next(c for c in self._clients if c.sock is sock))
+                    continue
+                client = next((c for c in self._clients if c.sock is sock), None)
+                if client is not None:  # not dropped meanwhile (a write to it failed)
+                    self._read(client)
             if not readable:
                 return None, False
         return self._received.popleft(), False

@@ -408,13 +408,8 @@ def test_the_truth_board_reads_whole_samples_only():
         board.write(np.full(6, i), np.full(6, -i), np.full(6, 2 * i))
         q, v, d = reader.read()
         assert np.all(q == i) and np.all(v == -i) and np.all(d == 2 * i)
-    board._a[0] += 1  # a write under way (the sequence odd): the reader waits until it is even again
-
-    def finish_write():
-        board._a[1:] = 7.0
-        board._a[0] += 1
-
-    import threading
-
-    threading.Timer(0.05, finish_write).start()
-    assert np.all(reader.read()[0] == 7.0)
+    board._a[0] += 1  # a writer killed mid-write leaves the sequence odd: the reader gives up with NaN
+    assert all(np.all(np.isnan(x)) for x in reader.read())  # rather than hang the loop that asked
+    board._a[0] += 1  # even again (the write finished after all): the next sample reads whole
+    board.write(np.ones(6), np.ones(6), np.ones(6))
+    assert np.all(reader.read()[2] == 1.0)
