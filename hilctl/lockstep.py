@@ -11,10 +11,14 @@ Real-time behaviour is measured against the arm in its own process (hilctl.emula
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import can
 
 from hilctl.clock import SimClock
-from hilctl.emulator import EmulatorServer
+
+if TYPE_CHECKING:
+    from hilctl.emulator import EmulatorServer
 
 
 class SteppedTime:
