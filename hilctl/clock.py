@@ -80,6 +80,7 @@ def tune_for_realtime(priority: int, cpu: int | None, helper_threads: tuple[int,
     core from the loop or from an emulated arm."""
     import os
 
+    _lower_timer_slack()
     notes = []
     for threads, prio in ((helper_threads, priority), (background_threads, max(1, priority - 1))):
         for tid in threads if priority > 0 else ():
@@ -98,6 +99,17 @@ def tune_for_realtime(priority: int, cpu: int | None, helper_threads: tuple[int,
         except (AttributeError, OSError) as exc:
             notes.append(f"SCHED_FIFO not set ({getattr(exc, 'strerror', None) or exc}); running with normal priority")
     return notes
+
+
+def _lower_timer_slack() -> None:
+    """Linux lets a sleep overrun by the thread's timer slack (50 µs by default) to batch wake-ups; 1 µs
+    lets the clock spin less before each deadline."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(29, 1000)  # PR_SET_TIMERSLACK, in ns
+    except (OSError, AttributeError):
+        pass
 
 
 def untune() -> None:

@@ -47,8 +47,7 @@ class InjectedFaults:
 
 class EmulatedArm:
     """The simulated arm behind the emulated motors. It does not run by itself: `advance_to` integrates
-    it up to a time of its clock (the wall clock when served on a bus, a stepped one in lockstep).
-    `on_step` (if set) is called after each advance that moved the arm, e.g. to publish its ground truth."""
+    it up to a time of its clock (the wall clock when served on a bus, a stepped one in lockstep)."""
 
     def __init__(self, plant: SimPlant, watchdog_s: float, faults: InjectedFaults | None = None,
                  clock: Callable[[], float] = time.monotonic):
@@ -57,7 +56,6 @@ class EmulatedArm:
         self.watchdog_s = watchdog_s
         self.faults = faults or InjectedFaults()
         self.clock = clock
-        self.on_step: Callable[[EmulatedArm], None] | None = None
         self._tau = np.zeros(self.n)
         self._enabled = np.zeros(self.n, bool)
         self._zero = np.zeros(self.n)
@@ -179,7 +177,6 @@ class EmulatedArm:
             self._steps = due - 1
         if max_steps is not None:
             due = min(due, self._steps + max_steps)
-        moved = due > self._steps
         while self._steps < due:
             self._steps += 1
             with self._lock:
@@ -189,8 +186,6 @@ class EmulatedArm:
                 # Disabled joints are braked: they keep their position and do not move.
                 self.plant.q[held] = held_q[held]
                 self.plant.v[held] = 0.0
-        if moved and self.on_step is not None:
-            self.on_step(self)
 
 
 class _ServerBus:
@@ -285,9 +280,12 @@ class EmulatorServer:
             detach()
 
 
-def serve(server: EmulatorServer, bus: can.BusABC, stop: threading.Event, idle_s: float = 0.05) -> None:
+def serve(server: EmulatorServer, bus: can.BusABC, stop: threading.Event, idle_s: float = 0.05,
+          answered: Callable[[], None] | None = None) -> None:
     """Serve on a bus in real time until `stop`: one thread answers each frame as it arrives, sends held
-    replies when due, and integrates the physics between frames (the arm's clock is the wall clock)."""
+    replies when due, and integrates the physics between frames (the arm's clock is the wall clock).
+    answered: called after each batch of frames is answered, before the replies leave (e.g. to publish
+    the ground truth of the state the replies carry, once a cycle)."""
     arm = server.arm
     flush = getattr(bus, "flush_tx", lambda: None)  # a bus that queues what is sent (socketcand's server)
     # What is allocated by now (NumPy, Pinocchio, the compiled kernels: most of the heap) is never scanned
@@ -297,9 +295,12 @@ def serve(server: EmulatorServer, bus: can.BusABC, stop: threading.Event, idle_s
     while not stop.is_set():
         wake = min(arm.next_step_at(), server.next_due())
         msg = bus.recv(timeout=min(max(0.0, wake - arm.clock()), idle_s))
-        while msg is not None:  # a cycle's commands are answered together, the physics after them
-            server.receive(msg)
-            msg = bus.recv(timeout=0.0)
+        if msg is not None:
+            while msg is not None:  # a cycle's commands are answered together, the physics after them
+                server.receive(msg)
+                msg = bus.recv(timeout=0.0)
+            if answered is not None:
+                answered()
         now = arm.clock()
         server.send_due(now)
         flush()

@@ -9,7 +9,8 @@ host): both stay on this machine.
     parent → child   stdin: one JSON line (the resolved profile, the bus), then nothing; EOF = the
                      parent is gone, and the child exits (also on Linux's parent-death signal)
     child → parent   stdout: one JSON line once the arm answers ({"ready": …, "port": …}, or {"error": …})
-    ground truth     (q, q̇, d) of the arm in a shared memory block under a sequence lock, for the log
+    ground truth     (q, q̇, d) of the arm as its replies of each cycle carry it, in a shared memory block
+                     under a sequence lock, for the log
 """
 
 from __future__ import annotations
@@ -164,8 +165,7 @@ def _child(truth_fd: int) -> int:
         answer({"error": str(exc)})
         return 2
     board = TruthBoard(served.robot.n, truth_fd)
-    served.arm.on_step = lambda arm: board.write(*arm.truth())
-    served.arm.on_step(served.arm)
+    board.write(*served.arm.truth())
     stop = threading.Event()
 
     def watch_parent() -> None:
@@ -182,7 +182,7 @@ def _child(truth_fd: int) -> int:
     answer({"ready": True, "interface": served.interface, "channel": served.channel,
             "host": served.host, "port": served.port})
     try:
-        serve(served.server, served.bus, stop)
+        serve(served.server, served.bus, stop, answered=lambda: board.write(*served.arm.truth()))
     finally:
         served.close()
     return 0
