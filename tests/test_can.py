@@ -36,9 +36,10 @@ PERIOD = 1 / 400  # the CAN profiles' rate
 # Wall-clock runs against the arm in its own process: 100 Hz, replies awaited 4.1 ms (the default for the
 # period: the frames' 1.62 ms on the wire plus a quarter period), 10 stale cycles (100 ms) before a fault.
 # Measured on the 2-core development machine, the exchange through the child process takes p50 0.8 ms and
-# p99 1.4 ms idle; under slow-machine.sh --cpus 0.5 (half a core for host and arm together, in 1 ms
-# slices) about four times that. The profiles' own 400 Hz and 3 stale cycles are what the lockstep tests
-# hold the loop to; real-time figures at the profiles' rate are bench/can_loop.py's.
+# p99 1.4 ms idle; under a CPU quota of half a core (cgroup cpu.max, for host and arm together, in 1 ms
+# slices) p50 1.3 ms and p99 3.6 ms at 100 Hz, 100 % of the replies inside 4.1 ms; a machine ten times
+# slower than that has 100 ms of silence before a fault. The profiles' own 400 Hz and 3 stale cycles are
+# what the lockstep tests hold the loop to; real-time figures at the profiles' rate are bench/can_loop.py's.
 WALL_CLOCK = ["rate_hz=100", "bus.reply_timeout_s=null", "safety.max_stale_cycles=10"]
 
 
