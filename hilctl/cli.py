@@ -97,8 +97,9 @@ def run(
 ) -> None:
     """Run the profile's experiment: one run and one MCAP log (logs/) per strategy, then a summary.
 
-    On a CAN profile hilctl first checks the bus load, then (on any bus but the in-process virtual
-    one) shows a preflight table and asks before enabling torque."""
+    On a CAN profile hilctl first checks the bus load, then shows a preflight table (which bus, each
+    joint's answer, position and faults) and, on any bus but an emulated arm's, asks before enabling
+    torque."""
     from hilctl.experiment import Experiment, writable_log_dir
     from hilctl.profile import load_profile
 
