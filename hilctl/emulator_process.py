@@ -42,12 +42,22 @@ class TruthBoard:
         self.n = n
         size = 8 * (1 + 3 * n)
         if fd is None:
-            self._file = tempfile.TemporaryFile()
-            self._file.truncate(size)
-            fd = self._file.fileno()
+            # Memory, not a file on disk: the kernel's write-back of a dirty page of a file mapping can
+            # block the writer for milliseconds, every few seconds.
+            if hasattr(os, "memfd_create"):
+                fd = os.memfd_create("hilctl-truth")
+            else:
+                with tempfile.TemporaryFile() as f:
+                    fd = os.dup(f.fileno())
+            os.ftruncate(fd, size)
         self.fd = fd
         self._mm = mmap.mmap(fd, size)
         self._a = np.frombuffer(self._mm, dtype=np.float64)
+
+    def close(self) -> None:
+        del self._a  # the view must go before the mapping it views
+        self._mm.close()
+        os.close(self.fd)
 
     def write(self, q: np.ndarray, v: np.ndarray, d: np.ndarray) -> None:
         a, n = self._a, self.n
@@ -129,6 +139,7 @@ class EmulatorProcess:
             self.proc.wait()
         self.proc.stdout.close()
         self._stderr.close()
+        self.truth.close()
 
 
 def _die_with_parent() -> None:
