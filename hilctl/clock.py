@@ -102,8 +102,8 @@ def tune_for_realtime(priority: int, cpu: int | None, helper_threads: tuple[int,
 
 
 def _lower_timer_slack() -> None:
-    """Linux lets a sleep overrun by the thread's timer slack (50 µs by default) to batch wake-ups; 1 µs
-    lets the clock spin less before each deadline."""
+    """Linux lets a thread's sleep overrun by its timer slack (50 µs by default) to batch wake-ups; at
+    1 µs the loop's sleep ends where the clock asked, inside its spin window before the deadline."""
     try:
         import ctypes
 
