@@ -1,4 +1,4 @@
-"""Metrics of a run log (DESIGN section 9) and comparisons between runs (the paper's Table 2).
+"""Metrics of a run log and comparisons between runs (the paper's Table 2).
 
 Vectorised over whole logs; no printing (the CLI renders). Errors are taken against the true position
 where the log has it, otherwise against the measured one, and every result says which.

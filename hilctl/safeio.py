@@ -44,9 +44,9 @@ def is_regular_file(path: Path) -> bool:
         return False
 
 
-def read_regular(path: Path, limit: int) -> bytes:
-    """The bytes of a regular file of at most `limit` bytes. OSError (strerror set) for anything else:
-    the open does not block on a FIFO (O_NONBLOCK), and nothing is read from what is not a file."""
+def _open_regular_fd(path: Path) -> tuple[int, os.stat_result]:
+    """A blocking descriptor on a regular file and its status; OSError (strerror set) for anything else: the
+    open does not block on a FIFO (O_NONBLOCK), and nothing is read from what is not a file."""
     why = check_name(str(path))
     if why is not None:
         raise OSError(0, why)
@@ -55,9 +55,19 @@ def read_regular(path: Path, limit: int) -> bytes:
         info = os.fstat(fd)
         if not stat.S_ISREG(info.st_mode):
             raise OSError(0, f"it is {kind_of(info.st_mode)}, not a regular file")
+        os.set_blocking(fd, True)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd, info
+
+
+def read_regular(path: Path, limit: int) -> bytes:
+    """The bytes of a regular file of at most `limit` bytes; OSError for anything else (_open_regular_fd)."""
+    fd, info = _open_regular_fd(path)
+    try:
         if info.st_size > limit:
             raise OSError(0, f"it is {info.st_size:,} bytes; the limit is {limit:,}")
-        os.set_blocking(fd, True)
         with os.fdopen(fd, "rb", closefd=False) as f:
             data = f.read(limit + 1)
     finally:
@@ -68,16 +78,9 @@ def read_regular(path: Path, limit: int) -> bytes:
 
 
 def open_regular(path: Path):
-    """A binary file object on a regular file of any size; OSError for anything else (see read_regular)."""
-    why = check_name(str(path))
-    if why is not None:
-        raise OSError(0, why)
-    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    """A binary file object on a regular file of any size; OSError for anything else (_open_regular_fd)."""
+    fd, _ = _open_regular_fd(path)
     try:
-        info = os.fstat(fd)
-        if not stat.S_ISREG(info.st_mode):
-            raise OSError(0, f"it is {kind_of(info.st_mode)}, not a regular file")
-        os.set_blocking(fd, True)
         return os.fdopen(fd, "rb")
     except BaseException:
         os.close(fd)

@@ -1,4 +1,4 @@
-"""Command shaping and supervision (DESIGN section 7): what reaches the actuators, and when to stop.
+"""Command shaping and supervision: what reaches the actuators, and when to stop.
 
 Shaping, in this order: finite check → per-joint torque limit, where at or past a position limit or
 over the velocity limit only torque pushing back into range passes → torque-rate limit.

@@ -252,19 +252,27 @@ def test_an_unknown_driver_lists_the_known_ones(tmp_path):
     assert "Traceback" not in proc.stderr
 
 
-def test_ctrl_c_mid_run_disables_the_motors_and_closes_the_log(tmp_path):
-    """`hilctl run --emulate` interrupted once its loop runs (the log holds a chunk of cycles: the readiness
-    signal): exit 130, a complete log whose stop event says interrupted, a disable frame for every motor."""
+def running_emulated(tmp_path, min_bytes: int, *overrides: str) -> subprocess.Popen:
+    """`hilctl run --emulate` (60 s, WALL_CLOCK) once its log holds `min_bytes`: the readiness signal that its
+    loop runs, never a fixed sleep."""
+    sets = [*WALL_CLOCK, *overrides, f"log.dir={tmp_path}"]
     proc = subprocess.Popen([str(HILCTL), "run", "-p", "canbus", "--emulate", "--yes", "--duration", "60",
-                             "--set", f"log.dir={tmp_path}", *[a for s in WALL_CLOCK for a in ("--set", s)]],
+                             *[a for s in sets for a in ("--set", s)]],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and proc.poll() is None:
         logs = list(tmp_path.glob("*.mcap"))
-        if logs and logs[0].stat().st_size > 20_000:
+        if logs and logs[0].stat().st_size > min_bytes:
             break
         time.sleep(0.05)
     assert proc.poll() is None, proc.communicate()
+    return proc
+
+
+def test_ctrl_c_mid_run_disables_the_motors_and_closes_the_log(tmp_path):
+    """`hilctl run --emulate` interrupted once its loop runs (the log holds a chunk of cycles: the readiness
+    signal): exit 130, a complete log whose stop event says interrupted, a disable frame for every motor."""
+    proc = running_emulated(tmp_path, 20_000)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "Traceback" not in err, err
@@ -273,6 +281,29 @@ def test_ctrl_c_mid_run_disables_the_motors_and_closes_the_log(tmp_path):
     assert log.complete and 0 < len(log.k) < 6000
     assert "interrupted" in next(e for e in log.events if e["kind"] == "stop")["reason"]
     assert disabled_ids(path) == {1, 2, 3, 4, 5, 6}
+
+
+def test_a_stopped_hilctl_run_resumes_into_the_stop_sequence(tmp_path):
+    """`hilctl run --emulate` frozen with SIGSTOP for 2 s (the emulated arm, in its own process, goes on; its
+    motors' watchdog is set out of the way, so what stops them is hilctl): on SIGCONT the next cycle is a
+    stall fault before its exchange, the stop sequence disables every motor, and no command computed before
+    the freeze is sent after it. The 2 s are the stimulus, not a wait."""
+    proc = running_emulated(tmp_path, 200_000, "emulator.watchdog_s=10")
+    os.kill(proc.pid, signal.SIGSTOP)
+    time.sleep(2.0)
+    os.kill(proc.pid, signal.SIGCONT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1 and "the loop stalled" in err and "Traceback" not in err, err
+    (path,) = tmp_path.glob("*.mcap")
+    log = read_log(path)
+    assert log.complete and "the loop stalled" in next(e for e in log.events if e["kind"] == "fault")["reason"]
+    with open(path, "rb") as f:
+        frames = [orjson.loads(m.data) for _, _, m in mcap.reader.make_reader(f).iter_messages(topics=["/can/frames"])]
+    # After the last logged cycle's own exchange (its frames come a fraction of a period after its time):
+    after = [f for f in frames if f["dir"] == "tx" and f["t"] > log.t[-1] + 0.5 / 100]
+    zero_torque, disable = "7fff7ff0000007ff", "fffffffffffffffd"
+    assert {f["data"] for f in after} <= {zero_torque, disable}, after
+    assert {f["id"] for f in after if f["data"] == disable} == {1, 2, 3, 4, 5, 6}
 
 
 def test_a_real_bus_needs_a_can_capable_kernel_or_says_why(tmp_path):

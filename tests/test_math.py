@@ -1,4 +1,4 @@
-"""The control math checked by identities and hand-computed answers (DESIGN.md §4, §10).
+"""The control math checked by identities and hand-computed answers (the README's "What is implemented").
 
 Expected values are derived here from the formulas (or from independent textbook implementations),
 never copied from running hilctl. Every tolerance says why it is what it is.
@@ -16,7 +16,7 @@ from hilctl.disturbance import paper
 from hilctl.model import load_urdf, urdf_path
 from hilctl.trajectory import Sine
 
-# DESIGN.md §4's parameter set, plus a second, unrelated one so no identity holds by coincidence.
+# The paper's parameter set, plus a second, unrelated one so no identity holds by coincidence.
 SURFACES = [
     ctl.Surface(p1=0.5, r1=1.8, p2=0.05, r2=1.4, p3=0.1),
     ctl.Surface(p1=1.3, r1=1.6, p2=0.7, r2=1.2, p3=0.4),
@@ -485,7 +485,7 @@ def test_steady_state_filter_poles_have_radius_omega0(omega0):
 
 
 def test_paper_disturbance_known_values():
-    """d = [sin t + e^−10t, 0.4 sin πt, sin t + e^−10t, 0.2 sin 2πt, sin t + e^−10t, 0.4 sin 2πt] (DESIGN §4).
+    """d = [sin t + e^−10t, 0.4 sin πt, sin t + e^−10t, 0.2 sin 2πt, sin t + e^−10t, 0.4 sin 2πt] (paper, sec. 5).
 
     t = 0: sin 0 + e^0 = 1 on joints 1, 3, 5 and 0 elsewhere. t = 0.25: sin 0.25 + e^−2.5 ≈ 0.329489,
     0.4·sin(π/4) = 0.2√2, 0.2·sin(π/2) = 0.2, 0.4·sin(π/2) = 0.4. rel 1e-12: libm rounding only.
