@@ -17,7 +17,7 @@ import numpy as np
 
 from hilctl import experiment
 from hilctl.experiment import Experiment
-from hilctl.log import read_log
+from hilctl.log_reader import read_log
 from hilctl.profile import load_profile
 
 

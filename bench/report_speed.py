@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hilctl.log import RunLog, read_log
+from hilctl.log import RunLog
+from hilctl.log_reader import read_log
 from hilctl.report import analyse
 
 

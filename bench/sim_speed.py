@@ -27,7 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from hilctl.experiment import Experiment
-from hilctl.log import RunLog, read_log
+from hilctl.log import RunLog
+from hilctl.log_reader import read_log
 from hilctl.profile import load_profile
 
 HILCTL = Path(sys.executable).with_name("hilctl")

@@ -24,7 +24,10 @@ import numpy as np
 
 from hilctl.experiment import Experiment
 from hilctl.profile import load_profile
-from hilctl.sweep import MemoryLog, SweepSpec, open_folder, plan, run_sweep
+from hilctl.sweep import MemoryLog, run_sweep
+from hilctl.sweep_folder import open_folder
+from hilctl.sweep_plan import plan
+from hilctl.sweep_spec import SweepSpec
 
 OMEGAS = [40, 60, 80, 100, 120, 140, 160, 200, 250, 300]
 

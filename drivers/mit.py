@@ -15,12 +15,19 @@ driver.params (per-joint keys take one value for every joint or a list of n_join
   command_ids      list of n 11-bit IDs (classic: ≤ 0xFF, sent back in data[0])   required
   reply_ids        damiao only: list of n MST_IDs, ≠ 0, ≠ 0x7FF        required
   master_id        classic only: the host ID replies arrive on         default 0
-  reply_dlc        classic only: 6 (Mini Cheetah) or 8 (AK, + temperature, error)   default 8
+  reply_dlc        classic only: 6 (Mini Cheetah), 7 (current Mini Cheetah firmware: + bus voltage,
+                   8 bits over 0–40 V) or 8 (AK, + temperature, error)            default 8
   p_max, v_max, t_max   per joint, symmetric ±max ranges set in the motor   required
   kp_max, kd_max   per joint                                           default 500, 5
   direction        per joint, +1 or −1                                 default 1
   offset           per joint, rad                                      default 0
   reply_timeout_s  reply wait in bring-up, shut-down and probe          default 0.25
+  watchdog_s       damiao: the motors' own CAN timeout (TIMEOUT, RID 9), set in RAM at bring-up
+                   before any enable frame and read back         default 25 control periods
+
+Bring-up (damiao) first reads each motor's configuration registers (drivers/damiao.py) and refuses the
+run on any difference from the profile; classic firmware has no such registers, and the preflight says
+so: its motors run with no watchdog hilctl can set.
 """
 
 from __future__ import annotations
@@ -33,22 +40,24 @@ from typing import Any
 
 import can
 import numpy as np
+from hilctl_drivers import damiao
 
 from hilctl.driver import (
     CycleFrames,
     DecodeError,
-    Device,
     Driver,
     DriverError,
-    EmulatedArm,
     JointState,
+    MotorConfigMismatch,
     Transport,
+    finite_torques,
     frame_bits,
     param_error,
     param_number,
     param_per_joint,
+    params_mapping,
+    watchdog_seconds,
 )
-from hilctl.errors import SafetyFault
 
 log = logging.getLogger(__name__)
 
@@ -103,6 +112,7 @@ class Ranges:
 
 
 DM_J4310 = Ranges(12.5, 30.0, 10.0)
+BUS_VOLTAGE_MAX = 40.0  # V: the 7-byte reply's last byte spans 0..40 V in 8 bits
 
 
 @dataclass(frozen=True)
@@ -111,8 +121,9 @@ class Reply:
     p: float
     v: float
     tau: float
-    code: int  # damiao: status nibble; classic: AK error byte (0 on 6-byte replies)
+    code: int  # damiao: status nibble; classic: AK error byte (0 on 6- and 7-byte replies)
     temperatures: tuple[float, ...]
+    bus_voltage: float | None = None  # classic 7-byte replies (Mini Cheetah firmware), V
 
 
 def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
@@ -171,7 +182,7 @@ def _byte(x: float) -> int:
 
 
 def pack_reply(motor_id: int, p: float, v: float, tau: float, ranges: Ranges, variant: str, *,
-               code: int = 0, temperatures: Sequence[float] = (), dlc: int = 8) -> bytes:
+               code: int = 0, temperatures: Sequence[float] = (), dlc: int = 8, bus_voltage: float = 24.0) -> bytes:
     """A reply frame's data. damiao: code = status nibble, temperatures = (T_MOS, T_rotor); classic:
     code = AK error byte and temperatures = (T,) on 8 bytes, neither on 6."""
     temps = [_byte(t) for t in temperatures]
@@ -183,13 +194,15 @@ def pack_reply(motor_id: int, p: float, v: float, tau: float, ranges: Ranges, va
     body = bytes((motor_id & 0xFF,)) + _pack_pvt(p, v, tau, ranges)
     if dlc == 6:
         return body
+    if dlc == 7:
+        return body + bytes((min(max(round(bus_voltage / BUS_VOLTAGE_MAX * 255), 0), 255),))
     if dlc != 8:
-        raise ValueError(f"classic MIT replies have 6 or 8 data bytes, not {dlc}")
+        raise ValueError(f"classic MIT replies have 6, 7 or 8 data bytes, not {dlc}")
     return body + bytes(((temps + [0])[0], code & 0xFF))
 
 
 def unpack_reply(data: bytes, ranges: Ranges, variant: str) -> Reply:
-    allowed = (8,) if variant == "damiao" else (6, 8)
+    allowed = (8,) if variant == "damiao" else (6, 7, 8)
     if len(data) not in allowed:
         raise DecodeError(f"{variant} MIT reply has {len(data)} data bytes, expected {' or '.join(map(str, allowed))}")
     r = ranges
@@ -200,6 +213,8 @@ def unpack_reply(data: bytes, ranges: Ranges, variant: str) -> Reply:
         return Reply(data[0] & 0xF, p, v, tau, data[0] >> 4, (float(data[6]), float(data[7])))
     if len(data) == 6:
         return Reply(data[0], p, v, tau, 0, ())
+    if len(data) == 7:
+        return Reply(data[0], p, v, tau, 0, (), data[6] * BUS_VOLTAGE_MAX / 255)
     return Reply(data[0], p, v, tau, data[7], (float(data[6]),))
 
 
@@ -245,7 +260,7 @@ class MitConfig:
 
 
 _COMMON_KEYS = {"variant", "command_ids", "p_max", "v_max", "t_max", "kp_max", "kd_max", "direction", "offset",
-                "reply_timeout_s"}
+                "reply_timeout_s", "watchdog_s"}
 _VARIANT_KEYS = {"damiao": {"reply_ids"}, "classic": {"master_id", "reply_dlc"}}
 
 
@@ -281,11 +296,7 @@ def _id_list(params: Mapping, key: str, n: int, top: int) -> tuple[int, ...]:
 
 def parse_params(params: Mapping[str, Any] | None, n_joints: int) -> MitConfig:
     """Validate the profile's driver.params; every error names the key and the bad value."""
-    if isinstance(n_joints, bool) or not isinstance(n_joints, int) or n_joints < 1:
-        raise DriverError(f"MIT driver needs at least one joint (got n_joints={n_joints!r})")
-    params = {} if params is None else params
-    if not isinstance(params, Mapping):
-        raise DriverError(f"driver.params: expected a mapping (got {params!r})")
+    params = params_mapping(params, n_joints, "MIT")
     n = n_joints
     variant = params.get("variant")
     if variant not in VARIANTS:
@@ -317,8 +328,9 @@ def parse_params(params: Mapping[str, Any] | None, n_joints: int) -> MitConfig:
             raise _bad("master_id", master, "the host/master ID is also one of command_ids")
         reply_ids = (master,)
         reply_dlc = params.get("reply_dlc", 8)
-        if reply_dlc not in (6, 8) or isinstance(reply_dlc, bool):
-            raise _bad("reply_dlc", reply_dlc, "expected 6 (Mini Cheetah) or 8 (AK with temperature and error)")
+        if reply_dlc not in (6, 7, 8) or isinstance(reply_dlc, bool):
+            raise _bad("reply_dlc", reply_dlc, "expected 6 (Mini Cheetah), 7 (Mini Cheetah with bus voltage) or 8 "
+                                               "(AK with temperature and error)")
 
     limits = {}
     for key, default in (("p_max", None), ("v_max", None), ("t_max", None), ("kp_max", 500.0), ("kd_max", 5.0)):
@@ -333,6 +345,7 @@ def parse_params(params: Mapping[str, Any] | None, n_joints: int) -> MitConfig:
     if any(d not in (1.0, -1.0) for d in direction):
         raise _bad("direction", params["direction"], "expected +1 or -1 per joint")
     offset = _per_joint(params, "offset", n, 0.0)
+    watchdog_seconds(params, None)  # a bad value is an error now, not at bring-up
     timeout = _number("reply_timeout_s", params.get("reply_timeout_s", 0.25))
     if not 0 < timeout <= 10:
         raise _bad("reply_timeout_s", params["reply_timeout_s"], "expected seconds in (0, 10]")
@@ -380,12 +393,7 @@ class MitDriver(Driver):
         return self._special(CLEAR_ERROR)
 
     def cycle(self, tau: np.ndarray) -> CycleFrames:
-        tau = np.asarray(tau, dtype=float)
-        if tau.shape != (self.n,):
-            raise ValueError(f"expected {self.n} joint torques, got shape {tau.shape}")
-        if not np.all(np.isfinite(tau)):  # last line of defence: never put a guessed torque on the bus
-            bad = [int(j) + 1 for j in np.flatnonzero(~np.isfinite(tau))]
-            raise SafetyFault(f"non-finite torque command for joint(s) {bad}")
+        tau = finite_torques(tau, self.n)  # last line of defence
         c = self.config
         # Pure torque: kp = kd = 0 makes p and v irrelevant; pack_command clamps t to ±t_max.
         frames = [_frame(c.command_ids[j], pack_command(0.0, 0.0, 0.0, 0.0, c.direction[j] * tau[j], c.ranges[j]))
@@ -420,7 +428,7 @@ class MitDriver(Driver):
             fault = ak_fault(reply.code)
         d = c.direction[j]
         return j, JointState(q=d * reply.p + c.offset[j], v=d * reply.v, tau=d * reply.tau, status=reply.code,
-                             fault=fault, temperatures=reply.temperatures)
+                             fault=fault, temperatures=reply.temperatures, bus_voltage=reply.bus_voltage)
 
     @staticmethod
     def _payload(msg: can.Message, dlc: int) -> bytes:
@@ -436,8 +444,73 @@ class MitDriver(Driver):
     def bits_per_cycle(self) -> int:
         return self.n * (frame_bits(8) + frame_bits(self.config.reply_dlc))
 
+    def frame_sizes(self) -> list[int]:
+        return [8] * self.n + [self.config.reply_dlc] * self.n
+
+    # -- the motors' own configuration
+    NO_WATCHDOG = "none: classic MIT / CubeMars AK firmware has no CAN-timeout register hilctl can set"
+
+    def configure(self, transport: Transport, strict: bool = True) -> list[dict]:
+        """damiao: read the configuration registers, set TIMEOUT in RAM, read it back, compare everything
+        with the profile (MotorConfigMismatch names each difference). classic: nothing to read."""
+        c = self.config
+        self.mismatches = [[] for _ in range(self.n)]
+        if c.variant != "damiao":
+            self.motors = [{"watchdog": self.NO_WATCHDOG} for _ in range(self.n)]
+            return self.motors
+        timeout_s = watchdog_seconds(self.params, self.period_s)
+        raw: list[dict[int, float | int]] = [{} for _ in range(self.n)]
+        for rid in (damiao.CTRL_MODE, damiao.PMAX, damiao.VMAX, damiao.TMAX, damiao.MST_ID, damiao.ESC_ID,
+                    damiao.CAN_BR, damiao.SW_VER):
+            self._registers(transport, rid, [damiao.read_request(cid, rid) for cid in c.command_ids], raw)
+        units = damiao.timeout_units(timeout_s)
+        self._registers(transport, damiao.TIMEOUT,
+                        [damiao.write_request(cid, damiao.TIMEOUT, units) for cid in c.command_ids], raw)
+        self._registers(transport, damiao.TIMEOUT, [damiao.read_request(cid, damiao.TIMEOUT) for cid in c.command_ids],
+                        raw)
+        for j in range(self.n):
+            want = damiao.Expected(c.command_ids[j], c.reply_ids[j], c.ranges[j].p_max, c.ranges[j].v_max,
+                                   c.ranges[j].t_max, timeout_s)
+            self.mismatches[j] = damiao.mismatches(j, raw[j], want, self.bus_bitrate, self.bus_fd)
+        problems = [line for joint in self.mismatches for line in joint]
+        if problems and strict:
+            raise MotorConfigMismatch("motor configuration differs from the profile: " + "; ".join(problems))
+        self.motors = [damiao.motor_config(r) | {"watchdog": "TIMEOUT (RID 9), set in RAM"} for r in raw]
+        return self.motors
+
+    def persist(self, transport: Transport) -> None:
+        """damiao: store every register to flash (0xAA), motors disabled; classic firmware has no store."""
+        if self.config.variant != "damiao":
+            raise DriverError("classic MIT firmware has no register store")
+        transport.send([damiao.store_request(cid) for cid in self.config.command_ids])
+
+    def _registers(self, transport: Transport, rid: int, frames: list[can.Message],
+                   into: list[dict[int, float | int]]) -> None:
+        """One register of every motor: the requests, then each motor's reply (a write's is its echo)."""
+        c = self.config
+        transport.send(frames)
+        got = transport.collect(damiao.RegisterReplies(c.reply_ids, c.command_ids, rid), self.n, c.reply_timeout_s)
+        silent = [j for j in range(self.n) if j not in got]
+        if silent:
+            raise DriverError("no answer to a register request (RID " + f"{rid} {damiao.NAMES.get(rid, '')})".strip()
+                              + " from " + ", ".join(f"joint {j + 1} (ESC_ID 0x{c.command_ids[j]:03X})" for j in silent)
+                              + "; are they powered and on this bus, Damiao firmware, and do their MST_IDs match "
+                                "driver.params.reply_ids?")
+        for j, reply in got.items():
+            into[j][rid] = reply.value
+
     # -- I/O phases
     def bring_up(self, transport: Transport) -> dict[int, JointState]:
+        if self.motors is None:  # the preflight has not done it: the watchdogs before any enable frame
+            try:
+                self.configure(transport)
+            except MotorConfigMismatch:
+                raise
+            except DriverError as exc:
+                raise DriverError(f"MIT bring-up failed: {exc}; no motor was enabled") from exc
+            except Exception as exc:  # noqa: BLE001 - a transport's error, as one line
+                raise DriverError(f"reading the motors' configuration failed ({type(exc).__name__}: {exc}); "
+                                  f"no motor was enabled") from exc
         states: dict[int, JointState] = {}
         try:
             for phase, frames in (("enable", self.enable_frames()),
@@ -514,90 +587,13 @@ class MitDriver(Driver):
         return transport.collect(self, self.n, c.reply_timeout_s)
 
 
-# ---------------------------------------------------------------------------------- device side
+# The emulated motors live in hilctl_drivers.mit_device (they import this module's codec).
+def __getattr__(name: str):
+    if name in ("DEVICE", "MitDevice"):
+        from hilctl_drivers.mit_device import MitDevice
 
-
-# FF…FB on classic firmware is not special: it is an ordinary command with kp, kd and p at full scale.
-_SPECIALS = {"damiao": (ENABLE, DISABLE, SET_ZERO, CLEAR_ERROR), "classic": (ENABLE, DISABLE, SET_ZERO)}
-
-
-def _fault_code(name: str, variant: str) -> int:
-    key = "".join(ch for ch in name.lower() if ch.isalnum())
-    if variant == "damiao":
-        return _DAMIAO_FAULT_CODES.get(key, _DAMIAO_GENERIC_FAULT)
-    return _AK_FAULT_CODES.get(key, _AK_GENERIC_FAULT)
-
-
-class MitDevice(Device):
-    """The motors, for `hilctl emulate`. Each handled frame gets one reply with the state from before the
-    frame is applied (as the firmware packs it in the RX interrupt) and the mode after it (an enable is
-    answered "enabled"). If the arm has `clear_fault(joint)`, Damiao FB calls it."""
-
-    name = "mit"
-    temperatures_c = 25.0  # the emulated arm has no thermal model
-
-    def __init__(self, params: dict[str, Any], n_joints: int):
-        super().__init__(params, n_joints)
-        self.config = c = parse_params(params, n_joints)
-        self._joint_by_command_id = {cid: j for j, cid in enumerate(c.command_ids)}
-
-    def handle(self, msg: can.Message, arm: EmulatedArm) -> list[can.Message]:
-        c = self.config
-        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
-            return []
-        data = bytes(msg.data)
-        if c.variant == "damiao" and msg.arbitration_id == DAMIAO_REGISTER_ID:
-            if len(data) != 8 or data[2] != DAMIAO_REFRESH:
-                return []  # register access is not emulated
-            j = self._joint_by_command_id.get(data[0] | data[1] << 8)
-            return [] if j is None else [self._reply(j, arm, *arm.state(j))]
-        j = self._joint_by_command_id.get(msg.arbitration_id)
-        if j is None or len(data) != 8:
-            return []
-
-        q, v, tau = arm.state(j)  # before this frame is applied
-        special = data[7] if data[:7] == SPECIAL_PREFIX and data[7] in _SPECIALS[c.variant] else None
-        if special == CLEAR_ERROR and hasattr(arm, "clear_fault"):
-            arm.clear_fault(j)
-        faulted = arm.fault(j) is not None
-        if faulted or special == DISABLE:
-            arm.set_torque(j, 0.0)  # a faulted motor drops out, like the hardware
-            arm.set_enabled(j, False)
-        elif special == ENABLE:
-            arm.set_enabled(j, True)
-        reply = self._reply(j, arm, q, v, tau)
-
-        if special == SET_ZERO:
-            arm.zero_position(j)
-        elif special is None and not faulted and arm.enabled(j):
-            p_des, v_des, kp, kd, t_ff = unpack_command(data, c.ranges[j])
-            d, t_max = c.direction[j], c.ranges[j].t_max
-            q_m, v_m = d * (q - c.offset[j]), d * v
-            tau_m = min(max(kp * (p_des - q_m) + kd * (v_des - v_m) + t_ff, -t_max), t_max)
-            arm.set_torque(j, d * tau_m)
-        return [reply]
-
-    def request_filters(self) -> list[dict]:
-        ids = list(self.config.command_ids)
-        if self.config.variant == "damiao":
-            ids.append(DAMIAO_REGISTER_ID)  # refresh requests (the preflight's probe)
-        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
-
-    def _reply(self, j: int, arm: EmulatedArm, q: float, v: float, tau: float) -> can.Message:
-        c = self.config
-        d, cid = c.direction[j], c.command_ids[j]
-        fault = arm.fault(j)
-        if c.variant == "damiao":
-            code = _fault_code(fault, "damiao") if fault else (0x1 if arm.enabled(j) else 0x0)
-            temps = (self.temperatures_c, self.temperatures_c)
-            reply_id = c.reply_ids[j]
-        else:
-            code = _fault_code(fault, "classic") if fault else 0
-            temps, reply_id = (self.temperatures_c,), c.reply_ids[0]
-        data = pack_reply(cid, d * (q - c.offset[j]), d * v, d * tau, c.ranges[j], c.variant,
-                          code=code, temperatures=temps, dlc=c.reply_dlc)
-        return _frame(reply_id, data)
+        return MitDevice
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 DRIVER = MitDriver
-DEVICE = MitDevice

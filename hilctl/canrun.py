@@ -21,10 +21,21 @@ from hilctl.emulator_process import EmulatorProcess
 from hilctl.errors import HilctlError, ProfileError
 from hilctl.lockstep import LockstepBus, SteppedTime
 from hilctl.model import Robot
-from hilctl.plants.can import BusError, CanPlant, CanTransport, check_bus_load, open_bus
+from hilctl.plants.can import (
+    CANFD_MTU,
+    UNIX_INTERFACE,
+    BusError,
+    CanPlant,
+    CanTransport,
+    check_bus_load,
+    fd_frame_time_s,
+    interface_mtu,
+    open_bus,
+)
 from hilctl.profile import LoadedProfile
 from hilctl.socketcand import DEFAULT_PORT, SocketcandServerBus
 from hilctl.text import plain
+from hilctl.unixcan import UnixCanServerBus
 
 _virtual_channels = itertools.count(1)
 
@@ -48,15 +59,64 @@ def param_error(lp: LoadedProfile, exc: drivers.DriverError) -> ProfileError:
 def make_driver(lp: LoadedProfile, n: int) -> drivers.Driver:
     info = driver_info(lp)
     try:
-        return info.driver(dict(lp.profile.driver.params), n)
+        host = info.driver(dict(lp.profile.driver.params), n)
+        bus = lp.profile.bus
+        host.bus_bitrate, host.bus_fd = motor_bitrate(bus, bus.fd), bus.fd
+        host.period_s = 1.0 / lp.profile.rate_hz
+        return host
     except drivers.DriverError as exc:  # the joint count is the robot's: say so, it may be the mismatch
         raise ProfileError(f"{param_error(lp, exc)}; robot.urdf {lp.profile.robot.urdf!r} has {n} joints") from None
+
+
+def periodic_bits_per_cycle(lp: LoadedProfile, host: drivers.Driver) -> float:
+    """A cycle's share of the classic frames the interface sends beside the cycles (a CiA 402 host's
+    heartbeat), with worst-case bit stuffing."""
+    period = 1.0 / lp.profile.rate_hz
+    return sum(drivers.frame_bits(n) * period / every for n, every in host.periodic_frames())
+
+
+def bits_per_cycle(lp: LoadedProfile, host: drivers.Driver) -> float:
+    """A classic bus's bits per cycle: the cycle's frames and its share of the periodic ones."""
+    return host.bits_per_cycle() + periodic_bits_per_cycle(lp, host)
+
+
+def wire_time(lp: LoadedProfile, host: drivers.Driver) -> float:
+    """Seconds one cycle's frames take on the bus, with worst-case bit stuffing; the periodic frames beside
+    the cycle (classic frames, at the nominal rate) count by their share of a period."""
+    bus = lp.profile.bus
+    periodic = periodic_bits_per_cycle(lp, host) / bus.bitrate
+    if not bus.fd:
+        return host.bits_per_cycle() / bus.bitrate + periodic
+    sizes = host.frame_sizes()
+    if sizes is None:
+        raise ProfileError(f"{lp.where('bus.fd')}: driver {lp.profile.driver.name!r} does not state the sizes of "
+                           "its frames, so its CAN FD bus load is unknown; use a classic bus (bus.fd: false)")
+    if bus.bitrate_switch and bus.data_bitrate is None:
+        raise ProfileError(f"{lp.where('bus.data_bitrate')}: missing; CAN FD with bit-rate switching "
+                           "(bus.bitrate_switch: true) needs the data phase's bit rate, e.g. 5000000")
+    if bus.bitrate_switch and bus.data_bitrate < bus.bitrate:
+        raise ProfileError(f"{lp.where('bus.data_bitrate')} = {bus.data_bitrate}: below the nominal bus.bitrate "
+                           f"{bus.bitrate}; the data phase is the faster one")
+    data_rate = bus.data_bitrate or bus.bitrate
+    try:
+        return sum(fd_frame_time_s(n, bus.bitrate, data_rate, bus.bitrate_switch) for n in sizes) + periodic
+    except ValueError as exc:
+        raise ProfileError(f"driver {lp.profile.driver.name!r}: {exc}") from None
+
+
+def describe_bus(bus) -> str:
+    """The bus's bit rates in words, e.g. for a refusal."""
+    if not bus.fd:
+        return f"a {bus.bitrate / 1e6:g} Mbit/s bus"
+    if not bus.bitrate_switch:
+        return f"a CAN FD bus at {bus.bitrate / 1e6:g} Mbit/s without bit-rate switching"
+    return f"a CAN FD bus at {bus.bitrate / 1e6:g} Mbit/s nominal, {bus.data_bitrate / 1e6:g} Mbit/s data"
 
 
 def reply_timeout(lp: LoadedProfile, host: drivers.Driver) -> float:
     """How long a cycle waits for replies: at least the frames' time on the wire, less than a period."""
     p = lp.profile
-    wire = host.bits_per_cycle() / p.bus.bitrate
+    wire = wire_time(lp, host)
     period = 1.0 / p.rate_hz
     timeout = p.bus.reply_timeout_s if p.bus.reply_timeout_s is not None else min(wire + 0.25 * period, 0.9 * period)
     if not wire <= timeout < period:
@@ -68,8 +128,16 @@ def reply_timeout(lp: LoadedProfile, host: drivers.Driver) -> float:
 
 def bus_load(lp: LoadedProfile, host: drivers.Driver) -> float:
     p = lp.profile
+    cycle_s = wire_time(lp, host)
+    if p.bus.fd:
+        cost = f"{cycle_s * 1e6:.1f} µs of frames a cycle"
+        remedy = "raise bus.data_bitrate, or split the joints over two buses"
+    else:
+        cost = f"{bits_per_cycle(lp, host):.0f} bits a cycle"
+        remedy = "raise the bitrate, or split the joints over two buses / use CAN FD (bus.fd)"
     try:
-        load = check_bus_load(host.bits_per_cycle(), p.bus.bitrate, p.rate_hz, p.bus.max_load, lp.where("rate_hz"))
+        load = check_bus_load(cycle_s, p.rate_hz, p.bus.max_load, lp.where("rate_hz"), describe_bus(p.bus), cost,
+                              remedy)
     except HilctlError as exc:
         raise ProfileError(str(exc)) from None
     reply_timeout(lp, host)
@@ -121,24 +189,40 @@ class ServedArm:
             raise HilctlError(f"driver {info.name!r} has no emulated device")
         self.interface, self.channel = interface or "lockstep", channel
         self.host = self.port = None
+        self.fd = emulator_fd(lp)
         try:
             device = info.device(dict(p.driver.params), robot.n)
             host_view = info.driver(dict(p.driver.params), robot.n)  # tells the joints of replies apart
         except drivers.DriverError as exc:
             raise param_error(lp, exc) from None
+        try:
+            device.set_factory(dict(p.emulator.motor_config), motor_bitrate(p.bus, self.fd))
+        except drivers.DriverError as exc:
+            raise ProfileError(f"{lp.where('emulator.motor_config')}: {exc}") from None
         physics = make_plant(lp, robot, 1.0 / p.emulator.physics_rate_hz)
-        self.arm = EmulatedArm(physics, p.emulator.watchdog_s, injected_faults(lp, robot.n), clock)
+        # No watchdog until the host sets the motors' own, as real motors ship.
+        self.arm = EmulatedArm(physics, None, injected_faults(lp, robot.n), clock)
         self.bus = None
+        if interface == "socketcand" and self.fd:
+            raise BusError(f"cannot serve CAN FD over socketcand (python-can's client carries classic frames "
+                           f"only): use --interface socketcan on an FD-capable vcan0 (MTU 72), or "
+                           f"{UNIX_INTERFACE} with a socket path as the channel")
         if interface == "socketcand":
             try:
                 self.bus = SocketcandServerBus(channel, host, port)  # no filters: the device ignores others
             except can.CanError as exc:
                 raise BusError(f"cannot serve socketcand: {exc}") from None
             self.host, self.port = self.bus.host, self.bus.port
+        elif interface == UNIX_INTERFACE:
+            try:
+                self.bus = UnixCanServerBus(channel)
+            except can.CanError as exc:
+                raise BusError(f"cannot serve {UNIX_INTERFACE}: {exc}") from None
         elif interface is not None:
-            self.bus = open_bus(interface, channel, p.bus.bitrate, device.request_filters())
+            self.bus = open_bus(interface, channel, p.bus.bitrate, device.request_filters(), fd=self.fd)
         try:
-            self.server = EmulatorServer(device, self.arm, host_view, self.bus.send if self.bus else None, self.bus)
+            self.server = EmulatorServer(device, self.arm, host_view, self.bus.send if self.bus else None, self.bus,
+                                         fd=self.fd, brs=p.bus.bitrate_switch)
         except BaseException:
             self.close()
             raise
@@ -157,10 +241,28 @@ class ServedArm:
 EMULATE_MODES = ("process", "thread", "lockstep")
 
 
+def motor_bitrate(bus, fd: bool) -> int:
+    """The bit rate a Damiao-style motor's bit-rate register names on this bus: on CAN FD the data phase's,
+    else the bus's."""
+    return (bus.data_bitrate or bus.bitrate) if fd else bus.bitrate
+
+
+def emulator_fd(lp: LoadedProfile) -> bool:
+    """Whether the emulated motors answer in CAN FD frames: emulator.fd, else as the bus."""
+    fd = lp.profile.emulator.fd
+    return lp.profile.bus.fd if fd is None else fd
+
+
 def emulator_bus(lp: LoadedProfile) -> tuple[str, str]:
-    """Where `--emulate` puts the arm: SocketCAN vcan0 where one is up, else socketcand on 127.0.0.1."""
-    if vcan0_up():
+    """Where `--emulate` puts the arm: SocketCAN vcan0 where one is up (FD-capable, MTU 72, where FD
+    frames are spoken), else socketcand on 127.0.0.1 for classic frames and hilctl's Unix-socket
+    interface for FD ones (python-can's socketcand client has no FD). The Unix socket's path is the
+    emulator process's to choose (channel "")."""
+    fd = lp.profile.bus.fd or emulator_fd(lp)
+    if vcan0_up() and (not fd or (interface_mtu("vcan0") or 0) >= CANFD_MTU):
         return "socketcan", "vcan0"
+    if fd:
+        return UNIX_INTERFACE, ""
     return "socketcand", lp.profile.bus.channel
 
 
@@ -171,6 +273,7 @@ class PreflightRow:
     q: float
     within_limits: bool
     fault: str | None
+    config: dict | None = None  # the motor's own configuration as the driver read it back
 
 
 class CanSession:
@@ -192,20 +295,22 @@ class CanSession:
         self.interface, self.channel = interface or p.bus.interface, channel or p.bus.channel
         timeout = reply_timeout(lp, host)
         truth = None
+        fd = {"fd": p.bus.fd, "data_bitrate": p.bus.data_bitrate}
         try:
             if emulate == "process":
                 if interface is None:
                     self.interface, self.channel = emulator_bus(lp)
                 self.process = EmulatorProcess(lp, self.interface, self.channel, robot.n)
                 options = {"host": self.process.host, "port": self.process.port} if self.process.port else {}
-                bus = open_bus(self.interface, self.channel, p.bus.bitrate, host.reply_filters(), **options)
+                self.channel = self.process.channel
+                bus = open_bus(self.interface, self.channel, p.bus.bitrate, host.reply_filters(), **fd, **options)
                 truth = self.process.truth.read
             elif emulate == "thread":
                 self.interface = "virtual"
                 self.channel = f"hilctl-emulated-{os.getpid()}-{next(_virtual_channels)}"
                 self.served = ServedArm(lp, self.interface, self.channel)
                 self.thread = ServedThread(self.served.server, self.served.bus)
-                bus = open_bus(self.interface, self.channel, p.bus.bitrate, host.reply_filters())
+                bus = open_bus(self.interface, self.channel, p.bus.bitrate, host.reply_filters(), **fd)
                 truth = self.served.arm.truth
             elif emulate == "lockstep":
                 self.interface = self.channel = "lockstep"
@@ -216,8 +321,8 @@ class CanSession:
                 truth = self.served.arm.truth
             else:
                 options = {"host": p.bus.host, "port": p.bus.port} if self.interface == "socketcand" else {}
-                bus = open_bus(self.interface, self.channel, p.bus.bitrate, host.reply_filters(), **options)
-            self.transport = CanTransport(bus)
+                bus = open_bus(self.interface, self.channel, p.bus.bitrate, host.reply_filters(), **fd, **options)
+            self.transport = CanTransport(bus, fd=p.bus.fd, brs=p.bus.bitrate_switch)
         except BaseException:
             self.close()
             raise
@@ -251,16 +356,40 @@ class CanSession:
         or may be."""
         return not self.emulated and self.interface != "virtual"
 
+    def motor_config(self) -> list[dict]:
+        """Each motor's own configuration, read once per session before any enable frame: the driver sets
+        the motors' watchdogs and refuses a motor whose configuration is not the profile's."""
+        if self.host.motors is None:
+            self.host.configure(self.transport)
+            self.transport.discard_stale(self.host)
+        return self.host.motors
+
     def preflight(self) -> list[PreflightRow]:
+        """Each joint's answer, position, faults and configuration. A motor whose configuration is not the
+        profile's refuses the run here (MotorConfigMismatch); one that does not answer the configuration
+        reads shows in the table, and the run is refused as for any joint that does not answer."""
+        unread = None
+        try:
+            motors = self.motor_config()
+        except drivers.MotorConfigMismatch:
+            raise
+        except drivers.DriverError as exc:
+            unread, motors = exc, []
         states = self.host.probe(self.transport)
         self.transport.discard_stale(self.host)
+        self.transport.check_format()  # before anything is enabled
         lim = self.robot.limits
         rows = []
         for j, name in enumerate(self.robot.joint_names):
             st = states.get(j)
             q = np.nan if st is None else st.q
             rows.append(PreflightRow(name, st is not None, q, bool(lim.q_min[j] <= q <= lim.q_max[j]),
-                                     None if st is None else st.fault))
+                                     None if st is None else st.fault, motors[j] if j < len(motors) else None))
+        if unread is not None and all(r.answered and r.within_limits and r.fault is None for r in rows):
+            raise unread  # every joint answers, yet the configuration could not be read: no torque either
+        for r in rows:
+            if unread is not None and not r.answered:
+                r.fault = str(unread)  # what the configuration read found: where to look
         return rows
 
     def close(self) -> None:

@@ -21,24 +21,20 @@ class SimClock:
         self.k += 1
 
 
-class RealTimeClock:
-    """Absolute deadlines at a fixed period: next = start + k·dt, never now + dt. A missed deadline
-    skips the lost periods and counts them instead of bursting to catch up. It sleeps until shortly
-    before a deadline, then spins the rest (never a busy loop for a whole period)."""
+class _WallClock:
+    """Cycles against the wall clock from start(): k, the counts of missed periods and the lateness, the
+    scheduled time k·dt. Subclasses say how a cycle waits for its deadline (wait_next)."""
 
-    realtime = True
-
-    def __init__(self, dt: float, spin_s: float = 200e-6, time_source=None):
+    def __init__(self, dt: float, time_source=None):
         """time_source: what has perf_counter() and sleep() (the time module; a fake one in tests)."""
         import time
 
         self._time = time if time_source is None else time_source
-        self.dt, self.spin_s = dt, spin_s
+        self.dt = dt
         self.k = 0
         self.missed = 0  # periods skipped over the run
         self.missed_now = 0  # periods skipped just before the current cycle
         self.lateness = 0.0  # how late the current cycle started, s
-        self.overran = False  # the last cycle ran past the next deadline
         self.t0 = 0.0
 
     def start(self) -> None:
@@ -48,6 +44,48 @@ class RealTimeClock:
     def now(self) -> float:
         """The cycle's scheduled time (the reference is sampled on the grid, not at the jittery wake-up)."""
         return self.k * self.dt
+
+
+class PacedClock(_WallClock):
+    """Stepped simulation time at the wall clock's pace (a live view shows the arm as it would move): cycle k
+    starts no earlier than k·dt − lead_s after the start. A simulation never skips a cycle, so when the
+    machine falls a whole period behind the pace slips (later deadlines move by the periods lost, counted in
+    `missed`) instead of running cycles back to back to catch up. It sleeps only once the loop is more than
+    lead_s ahead, and then to the deadline: on a busy machine each sleep costs a wait for a core, so a
+    few ms ahead (invisible to a viewer) keeps the pace where a sleep every cycle lost it (measured on a
+    machine with five other users: 0.68× against 0.47× real time, medians of four 2 s runs). No spin."""
+
+    paced = True
+
+    def __init__(self, dt: float, lead_s: float = 0.005, time_source=None):
+        super().__init__(dt, time_source)
+        self.lead_s = lead_s
+
+    def wait_next(self) -> None:
+        perf, dt = self._time.perf_counter, self.dt
+        self.k += 1
+        target = self.t0 + (self.k + self.missed) * dt
+        behind = perf() - target
+        self.missed_now = int(behind / dt) if behind > dt else 0
+        self.missed += self.missed_now
+        target += self.missed_now * dt
+        remaining = target - perf()
+        if remaining > self.lead_s:
+            self._time.sleep(remaining)
+        self.lateness = max(0.0, perf() - target)
+
+
+class RealTimeClock(_WallClock):
+    """Absolute deadlines at a fixed period: next = start + k·dt, never now + dt. A missed deadline
+    skips the lost periods and counts them instead of bursting to catch up. It sleeps until shortly
+    before a deadline, then spins the rest (never a busy loop for a whole period)."""
+
+    realtime = True
+
+    def __init__(self, dt: float, spin_s: float = 200e-6, time_source=None):
+        super().__init__(dt, time_source)
+        self.spin_s = spin_s
+        self.overran = False  # the last cycle ran past the next deadline
 
     def wait_next(self) -> None:
         perf, dt = self._time.perf_counter, self.dt

@@ -79,18 +79,24 @@ class ImprovedReaching:
 
 
 class Controller:
+    """friction: the nominal model's joint friction (identified), compensated at the estimated velocity."""
+
     name = "controller"
 
-    def __init__(self, model: pin.Model):
+    def __init__(self, model: pin.Model, friction=None):
         self.model = model
         self.data = model.createData()
+        self.friction = friction
 
     def compute(self, q_d, qd_d, qdd_d, q_hat, qd_hat, a_hat) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(τ, e, s); s is zero for controllers without a sliding surface."""
         raise NotImplementedError
 
     def torque(self, q_hat, qd_hat, qdd_cmd):
-        return pin.rnea(self.model, self.data, q_hat, qd_hat, qdd_cmd)
+        tau = pin.rnea(self.model, self.data, q_hat, qd_hat, qdd_cmd)
+        if self.friction is not None:
+            tau = tau + self.friction.torque(qd_hat)
+        return tau
 
 
 class Nftsmc(Controller):
@@ -99,8 +105,8 @@ class Nftsmc(Controller):
     `surface` and `reaching` state the law; `nftsmc_command` is the same arithmetic compiled, which
     tests check against them."""
 
-    def __init__(self, model, name: str, surface: Surface, reaching):
-        super().__init__(model)
+    def __init__(self, model, name: str, surface: Surface, reaching, friction=None):
+        super().__init__(model, friction)
         self.name, self.surface, self.reaching = name, surface, reaching
         sf = surface
         if isinstance(reaching, ImprovedReaching):
@@ -142,8 +148,8 @@ class ComputedTorquePD(Controller):
 
     name = "ctc-pd"
 
-    def __init__(self, model, kp: np.ndarray, kd: np.ndarray):
-        super().__init__(model)
+    def __init__(self, model, kp: np.ndarray, kd: np.ndarray, friction=None):
+        super().__init__(model, friction)
         self.kp, self.kd = np.asarray(kp, float), np.asarray(kd, float)
         self._zero = np.zeros(model.nv)
 

@@ -10,6 +10,8 @@ generically; a message that does not fit the layout is decoded that way too.
 
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
@@ -17,7 +19,8 @@ CYCLE_FIELDS: tuple[str, ...] = tuple(
     "q_des qd_des qdd_des q_meas q_hat qd_hat a_hat d_hat e s tau_ctrl tau_applied".split()
 )
 TRUTH_FIELDS: tuple[str, ...] = ("q_true", "qd_true", "d_true")
-ARRAY_FIELDS = CYCLE_FIELDS + TRUTH_FIELDS
+EXTRA_FIELDS: tuple[str, ...] = ("d_residual",)  # only in logs written by `hilctl replay` of hardware runs
+ARRAY_FIELDS = CYCLE_FIELDS + TRUTH_FIELDS + EXTRA_FIELDS
 FIELD_NUMBER = {"k": 1, "t": 2} | {name: 3 + i for i, name in enumerate(ARRAY_FIELDS)}
 MESSAGE_NAME = "hilctl.Cycle"
 
@@ -39,6 +42,8 @@ DESCRIPTIONS = {
     "q_true": "true joint position, simulation ground truth [rad]",
     "qd_true": "true joint velocity, simulation ground truth [rad/s]",
     "d_true": "true lumped disturbance M0(q)·q̈ + n0(q, q̇) − τ, simulation ground truth [N·m]",
+    "d_residual": "inverse-dynamics residual M0(q)·q̈ + n0(q, q̇) − τ of the nominal model, q, q̇, q̈ from a "
+                  "smoothed fit of q_meas (replayed logs without ground truth) [N·m]",
 }
 
 
@@ -88,8 +93,10 @@ class CycleLayout:
         template += _tag(2, 1)
         self.t_at = len(template)
         template += bytes(8)
+        prefixes = []  # the tag and length bytes before each field's doubles
         for name in self.fields:
-            template += _tag(FIELD_NUMBER[name], 2) + bytes([8 * self.n])
+            prefixes.append(_tag(FIELD_NUMBER[name], 2) + bytes([8 * self.n]))
+            template += prefixes[-1]
             data_at.append(len(template))
             template += bytes(8 * self.n)
         self.size = len(template)
@@ -102,6 +109,10 @@ class CycleLayout:
         self._fixed = np.flatnonzero(~is_data)  # tag and length bytes: the same in every message
         self._k = np.arange(self.k_at, self.k_at + 8)
         self._t = np.arange(self.t_at, self.t_at + 8)
+        # encode_one: k and t with their tags in one pack, then each field's prefix and doubles.
+        self._head = struct.Struct(f"<{self.k_at}sq{self.t_at - self.k_at - 8}sd")
+        self._head_tags = _tag(1, 1), _tag(2, 1)
+        self._prefixes = prefixes
 
     def encode_block(self, k: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarray:
         """Messages (B, size) uint8 of cycles k (B,), t (B,), values float64 (B, len(fields), n)."""
@@ -111,6 +122,15 @@ class CycleLayout:
         raw[:, self._t] = np.asarray(t, "<f8").reshape(count, 1).view(np.uint8)
         raw[:, self._values] = np.ascontiguousarray(values, "<f8").reshape(count, -1).view(np.uint8)
         return raw
+
+    def encode_one(self, k: int, t: float, values: np.ndarray) -> bytes:
+        """One message, the same bytes as encode_block's, for a few messages at a time: no fixed cost of array
+        set-up (encode_block's ≈ 0.1 ms pays off over blocks of tens of cycles)."""
+        data, step = memoryview(np.ascontiguousarray(values, "<f8").tobytes()), 8 * self.n
+        parts = [self._head.pack(self._head_tags[0], k, self._head_tags[1], t)]
+        for i, prefix in enumerate(self._prefixes):
+            parts += (prefix, data[i * step:(i + 1) * step])
+        return b"".join(parts)
 
     def encode(self, k: int, t: float, values: np.ndarray) -> bytes:
         """One message; values float64 (len(fields), n)."""

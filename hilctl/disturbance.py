@@ -20,19 +20,22 @@ def paper(t: float) -> np.ndarray:
 class Disturbance:
     """`kind` 'paper' (needs six joints), 'constant' (`values`) or 'none', times `scale`.
 
-    Every kind is d(t) = scale·(A·sin(ω t) + B·e^(−λ t) + C) per joint; `terms` gives (A, ω, B, C) and λ,
-    which the simulated arm's compiled integrator evaluates itself."""
+    Every kind is d(t) = scale·(A·sin(ω t + φ) + B·e^(−λ t) + C) per joint; `terms` gives (A, ω, B, C, φ)
+    and λ, which the simulated arm's compiled integrator evaluates itself. φ (`phase`, rad) is 0 unless
+    the model is drawn (plant.uncertainty.disturbance_phase)."""
 
     KINDS = ("none", "paper", "constant")
 
-    def __init__(self, kind: str, n: int, scale: float = 1.0, values: np.ndarray | None = None):
+    def __init__(self, kind: str, n: int, scale: float = 1.0, values: np.ndarray | None = None,
+                 phase: np.ndarray | float = 0.0):
         if kind not in self.KINDS:
             raise ValueError(f"unknown disturbance kind {kind!r}")
         if kind == "paper" and n != 6:
             raise ValueError(f"the paper's disturbance is defined for 6 joints, the robot has {n}")
         self.kind = kind
         self.scale = float(scale)
-        self.terms = np.zeros((4, n))
+        self.terms = np.zeros((5, n))
+        self.terms[4] = phase
         self.decay = 0.0
         if kind == "paper":
             self.terms[0], self.terms[1], self.terms[2] = _PAPER_A, _PAPER_W, _PAPER_B
@@ -41,5 +44,5 @@ class Disturbance:
             self.terms[3] = 0.0 if values is None else np.asarray(values, dtype=float)
 
     def __call__(self, t: float) -> np.ndarray:
-        a, w, b, c = self.terms
-        return self.scale * (a * np.sin(w * t) + b * np.exp(-self.decay * t) + c)
+        a, w, b, c, phase = self.terms
+        return self.scale * (a * np.sin(w * t + phase) + b * np.exp(-self.decay * t) + c)

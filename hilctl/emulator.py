@@ -1,8 +1,10 @@
 """An emulated arm on a CAN bus: the device side of a driver, backed by the simulated arm.
 
 It behaves like the hardware: a reply carries the state from before the command it answers, a motor
-that stops hearing commands disables itself (CAN-timeout watchdog), disabled joints hold still
-(brakes), and faults can be injected: a joint stops replying, replies with the wrong length or on the
+whose own watchdog is set (Damiao TIMEOUT, a CiA 402 drive's consumer heartbeat time: the device side
+sets it when the host writes it; the factory default is no watchdog, as real motors ship) disables
+itself when it stops hearing the host for that long, disabled joints hold still (brakes), and faults
+can be injected: a joint stops replying, replies with the wrong length or on the
 wrong ID, a motor raises a fault flag, replies come late, the whole arm dies.
 
 Time is injected. Served on a bus (`serve`), the arm runs on the wall clock in one thread that answers
@@ -45,15 +47,34 @@ class InjectedFaults:
     die_at_s: float | None = None  # the whole emulator stops answering (a dead arm or bus)
 
 
+@dataclass(frozen=True)
+class WatchdogTrip:
+    """A motor disabled by its own watchdog: `silence_s` after it last heard the host (on the arm's
+    physics clock, so at most one physics step past `timeout_s` when the arm keeps up)."""
+
+    joint: int
+    silence_s: float
+    timeout_s: float
+
+    def describe(self) -> str:
+        return (f"joint {self.joint + 1}: disabled by its own watchdog {self.silence_s * 1e3:.1f} ms after it last "
+                f"heard the host (timeout {self.timeout_s * 1e3:.1f} ms)")
+
+
 class EmulatedArm:
     """The simulated arm behind the emulated motors. It does not run by itself: `advance_to` integrates
     it up to a time of its clock (the wall clock when served on a bus, a stepped one in lockstep)."""
 
-    def __init__(self, plant: SimPlant, watchdog_s: float, faults: InjectedFaults | None = None,
+    def __init__(self, plant: SimPlant, watchdog_s: float | None = None, faults: InjectedFaults | None = None,
                  clock: Callable[[], float] = time.monotonic):
+        """watchdog_s: every motor's watchdog as it leaves the factory (None: none, as real motors ship);
+        the device side changes it when the host sets the motor's own (set_watchdog)."""
         self.plant = plant
         self.n = plant.q.shape[0]
-        self.watchdog_s = watchdog_s
+        self.watchdog_s = np.full(self.n, np.inf if watchdog_s is None else float(watchdog_s))
+        self.trips: list[WatchdogTrip] = []  # every watchdog expiry, in order
+        self.listeners: list[Callable[[str], None]] = []  # told of watchdog changes, enables and trips
+        self.trip_listeners: list[Callable[[int], None]] = []  # a device whose state must follow a trip
         self.faults = faults or InjectedFaults()
         self.clock = clock
         self._tau = np.zeros(self.n)
@@ -76,18 +97,35 @@ class EmulatedArm:
 
     def set_torque(self, joint: int, tau: float) -> None:
         with self._lock:
-            self._last_command[joint] = self.clock()
             if self._enabled[joint] and self.fault(joint) is None:
                 self._tau[joint] = tau
 
     def set_enabled(self, joint: int, enabled: bool) -> None:
         with self._lock:
+            if enabled and not self._enabled[joint]:
+                self._last_command[joint] = self.clock()  # the watchdog counts from the enable
+                self._say(f"joint {joint + 1}: enabled")
             self._enabled[joint] = enabled
-            self._last_command[joint] = self.clock()
             if enabled:
                 self._trips.discard(joint)
             else:
                 self._tau[joint] = 0.0
+
+    def feed_watchdog(self, joint: int) -> None:
+        """The motor heard the host (a command frame; a CiA 402 drive: the host's heartbeat)."""
+        self._last_command[joint] = self.clock()
+
+    def set_watchdog(self, joint: int, seconds: float | None) -> None:
+        """The motor's own watchdog as the host set it (None or 0: none)."""
+        with self._lock:
+            value = np.inf if not seconds else float(seconds)
+            if value != self.watchdog_s[joint]:
+                self.watchdog_s[joint] = value
+                self._say(f"joint {joint + 1}: watchdog " + ("off" if value == np.inf else f"{value * 1e3:.1f} ms"))
+
+    def _say(self, text: str) -> None:
+        for listener in self.listeners:
+            listener(text)
 
     def enabled(self, joint: int) -> bool:
         return bool(self._enabled[joint])
@@ -157,15 +195,21 @@ class EmulatedArm:
         return self.faults.late_s if late is not None and self.now() >= late else 0.0
 
     def check_watchdog(self, at: float | None = None) -> None:
-        """Disable every enabled motor that has heard no command for longer than its CAN timeout."""
+        """Disable every enabled motor that has not heard the host for longer than its own watchdog."""
         now = self.clock() if at is None else at
         with self._lock:
             expired = self._enabled & (now - self._last_command > self.watchdog_s)
             for j in np.flatnonzero(expired):
+                j = int(j)
                 self._enabled[j] = False
                 self._tau[j] = 0.0
-                self._trips.add(int(j))
+                self._trips.add(j)
                 self.watchdog_trips += 1
+                trip = WatchdogTrip(j, float(now - self._last_command[j]), float(self.watchdog_s[j]))
+                self.trips.append(trip)
+                self._say(trip.describe())
+                for listener in self.trip_listeners:
+                    listener(j)
 
     def advance_to(self, now: float, max_steps: int | None = None) -> None:
         """Integrate the physics steps due by clock time `now` (at most `max_steps` of them), the watchdog
@@ -208,8 +252,12 @@ class EmulatorServer:
     thread (or the lockstep exchange) drives it."""
 
     def __init__(self, device: Device, arm: EmulatedArm, host: Driver,
-                 transmit: Callable[[can.Message], None] | None, bus: can.BusABC | None = None):
+                 transmit: Callable[[can.Message], None] | None, bus: can.BusABC | None = None,
+                 fd: bool = False, brs: bool = False):
         self.device, self.arm, self.host, self.bus = device, arm, host, bus
+        # The motors' configured frame format: a motor set up for CAN FD answers in FD frames, one set up
+        # for classic CAN in classic frames, whatever the host sends (as the hardware does).
+        self.fd, self.brs = fd, fd and brs
         self.transmit = transmit or (lambda msg: None)  # lockstep connects its own later
         self.errors = 0
         self.handled = 0
@@ -225,11 +273,7 @@ class EmulatorServer:
             self.network = network
 
     def _joint_of(self, msg: can.Message) -> int | None:
-        try:
-            decoded = self.host.decode(msg)
-        except Exception:  # noqa: BLE001 - not a reply the host understands: not a joint's
-            return None
-        return None if decoded is None else decoded[0]
+        return self.host.joint_of(msg)
 
     def receive(self, msg: can.Message) -> None:
         """One frame from the bus, answered. The watchdog is the physics' to check, at every step: the
@@ -269,6 +313,7 @@ class EmulatorServer:
             self._transmit(heapq.heappop(self._held)[2])
 
     def _transmit(self, msg: can.Message) -> None:
+        msg.is_fd, msg.bitrate_switch = self.fd, self.brs
         try:
             self.transmit(msg)
         except can.CanError:

@@ -4,7 +4,8 @@ In the host's interpreter the arm would share one GIL with the loop, its bus rea
 and every reply would wait for the loop's thread (measured on a slower machine: ≈ 2 ms, more than the
 reply deadline). In a child process it answers at once. The two talk over SocketCAN where a vcan0 is
 up, else over socketcand on 127.0.0.1 (hilctl.socketcand; python-can's `socketcand` client on the
-host): both stay on this machine.
+host), or for CAN FD over a Unix socket (hilctl.unixcan, in a directory only this user can open): all
+stay on this machine.
 
     parent → child   stdin: one JSON line (the resolved profile, the bus), then nothing; EOF = the
                      parent is gone, and the child exits (also on Linux's parent-death signal)
@@ -29,6 +30,7 @@ import time
 import numpy as np
 
 from hilctl.errors import HilctlError
+from hilctl.plants.can import UNIX_INTERFACE
 
 READY_TIMEOUT_S = 300.0  # the child imports NumPy, Pinocchio, python-can and loads (or compiles) kernels
 
@@ -84,6 +86,12 @@ class EmulatorProcess:
 
     def __init__(self, lp, interface: str, channel: str, n: int):
         self.truth = TruthBoard(n)
+        self._socket_dir = None
+        if interface == UNIX_INTERFACE and not channel:
+            # The socket in a directory of this process's (mode 0700): no other user reaches the arm, and
+            # what a killed child leaves behind goes with the directory.
+            self._socket_dir = tempfile.TemporaryDirectory(prefix="hilctl-can-")
+            channel = os.path.join(self._socket_dir.name, "bus")
         self._stderr = tempfile.TemporaryFile()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "hilctl.emulator_process", str(self.truth.fd)],
@@ -140,6 +148,8 @@ class EmulatorProcess:
         self.proc.stdout.close()
         self._stderr.close()
         self.truth.close()
+        if self._socket_dir is not None:
+            self._socket_dir.cleanup()
 
 
 def _die_with_parent() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import json
 import os
 import platform
 import sys
@@ -21,16 +22,20 @@ import hilctl
 from hilctl import observers as obs
 from hilctl.builders import load_robot, make_controller, make_observer, make_plant, make_trajectory, per_joint
 from hilctl.canrun import EMULATE_MODES, CanSession, bus_load, injected_faults, make_driver
-from hilctl.clock import RealTimeClock, SimClock, tune_for_realtime, untune
+from hilctl.clock import PacedClock, RealTimeClock, SimClock, tune_for_realtime, untune
+from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
+from hilctl.driver import DriverError, MotorConfigMismatch
 from hilctl.errors import HilctlError, LogError, ProfileError, RunLogFailed
 from hilctl.lockstep import LockstepClock, SteppedTime
-from hilctl.log import FRAMES_TOPIC, TIMING_TOPIC, LogExists, RunLog
+from hilctl.log import LogExists, RunLog
+from hilctl.log_format import FRAMES_TOPIC, TIMING_TOPIC, TORQUE_LAG
 from hilctl.loop import LoopOutcome, LoopParts, compile_kernels, run_loop, signals_held
 from hilctl.model import Robot
 from hilctl.profile import LoadedProfile
 from hilctl.safety import Shaper, Supervisor
 from hilctl.stats import JointSummary, RunStats
 from hilctl.trajectory import BlendFromPose
+from hilctl.uncertainty import draw
 
 GIL_SWITCH_S = 1e-3  # measured on the 2-core VM, 400 Hz: 100 µs thrashes (compute p50 ×2.5), 1 ms is best
 
@@ -95,6 +100,8 @@ def run_metadata(lp: LoadedProfile, controller: str, observer: str, robot: Robot
         "joint_names": ",".join(robot.joint_names),
         "torque_limit": ",".join(repr(float(x)) for x in tau_max),
         "transient_s": repr(lp.profile.transient_s),
+        # The model's values drawn for this seed (plant.uncertainty distributions), JSON; {} if none.
+        "drawn": json.dumps(draw(lp.profile.plant.uncertainty, lp.profile.seed, robot.n).values),
         "hilctl_version": hilctl.__version__,
         "pinocchio_version": pin.__version__,
         "numpy_version": np.__version__,
@@ -110,9 +117,12 @@ class Experiment:
     preflight and ask for consent before run() enables torque."""
 
     def __init__(self, lp: LoadedProfile, controller: str, emulate: bool | str = False,
-                 interface: str | None = None, channel: str | None = None):
+                 interface: str | None = None, channel: str | None = None, paced: bool = False,
+                 trajectory=None):
         """emulate: False (the profile's bus), True (an emulated arm in its own process; in this one on
-        `interface` virtual), or one of hilctl.canrun.EMULATE_MODES."""
+        `interface` virtual), or one of hilctl.canrun.EMULATE_MODES. paced: a simulation runs at the wall
+        clock's pace (a live view) instead of as fast as it can. trajectory: a reference to follow instead
+        of the profile's (an identification's excitation), with `sample(t)` and `start_from(q0)`."""
         p = lp.profile
         self.lp, self.controller = lp, controller
         if emulate is True:
@@ -129,12 +139,13 @@ class Experiment:
         self.tau_max = tau_max = (limits.tau_max if p.safety.torque_limit is None
                                   else per_joint(lp, "safety.torque_limit", n))
         self.stats = RunStats(n, p.transient_s)
-        trajectory = make_trajectory(lp, n)
-        if p.trajectory.relative and p.trajectory.blend_s <= 0:
-            raise ProfileError(f"{lp.where('trajectory.relative')}: a trajectory relative to the start pose "
-                               "needs trajectory.blend_s > 0")
-        if p.trajectory.blend_s > 0:
-            trajectory = BlendFromPose(trajectory, p.trajectory.blend_s, p.trajectory.relative)
+        if trajectory is None:
+            trajectory = make_trajectory(lp, n)
+            if p.trajectory.relative and p.trajectory.blend_s <= 0:
+                raise ProfileError(f"{lp.where('trajectory.relative')}: a trajectory relative to the start pose "
+                                   "needs trajectory.blend_s > 0")
+            if p.trajectory.blend_s > 0:
+                trajectory = BlendFromPose(trajectory, p.trajectory.blend_s, p.trajectory.relative)
         self.on_can = p.plant.kind == "can"
         self.session = None
         self.consented = False  # set by whoever showed the preflight and got consent
@@ -147,7 +158,11 @@ class Experiment:
             clock = RealTimeClock(self.dt) if self.time is None else LockstepClock(self.dt, self.time)
         else:
             self.plant = make_plant(lp, robot, self.dt)
-            clock = SimClock(self.dt)
+            clock = PacedClock(self.dt) if paced else SimClock(self.dt)
+        self.paced = paced and not self.on_can
+        # The log's topics beyond /hil/cycle and /hil/events (a live view serves the same ones).
+        self.extra_topics = (TIMING_TOPIC, FRAMES_TOPIC) if self.on_can else (TIMING_TOPIC,) if self.paced else ()
+        self.live = None  # a hilctl.live.LiveServer, set by the caller: the run is served to viewers too
         self.parts = dict(
             observer=make_observer(self.observer_kind, p, robot, self.dt),
             controller=make_controller(controller, lp, robot),
@@ -166,6 +181,13 @@ class Experiment:
         compile_kernels(parts["observer"], trajectory, parts["controller"], parts["supervisor"], parts["shaper"],
                         robot.n)
         self.log_dir = Path(p.log.dir)
+
+    @property
+    def log_fields(self) -> tuple[str, ...]:
+        """The /hil/cycle fields of this run's log, known before a CAN run connects (an emulated arm
+        reports its ground truth, hardware has none)."""
+        truth = self.plant.has_truth if self.plant is not None else bool(self.emulate)
+        return CYCLE_FIELDS + (TRUTH_FIELDS if truth else ())
 
     def connect(self) -> CanSession:
         """Open the bus (and start the emulated arm); nothing is enabled yet."""
@@ -192,10 +214,25 @@ class Experiment:
         now = datetime.now(timezone.utc)
         started = time.perf_counter()
         metadata = run_metadata(lp, self.controller, self.observer_kind, self.robot, self.tau_max)
+        records = {}
         if self.on_can:
             metadata |= {"bus": self.session.describe(), "driver": p.driver.name,
                          "bus_load": f"{self.bus_load:.3f}", "emulated": str(bool(self.emulate)).lower(),
                          "emulator": self.emulate or "none"}
+            try:  # before any enable frame: the motors' watchdogs set, their configuration checked
+                motors = self.session.motor_config()
+            except MotorConfigMismatch:  # not the profile's arm: refused before anything is logged
+                self.close()
+                raise
+            except DriverError:  # silent motors: the bring-up meets it again, a fault in the log
+                motors = []
+            except BaseException:
+                self.close()
+                raise
+            records["motors"] = {"joints": motors_json(self.robot.joint_names, motors)}
+        # What the observer was fed each cycle, for `hilctl replay`: q_meas of the cycle and tau_applied
+        # this many logged cycles before (zero before the first).
+        metadata[TORQUE_LAG] = str(self.plant.torque_lag)
         log = None
         try:
             with signals_held():  # a Ctrl-C waits until the log exists whole, then ends it below
@@ -203,7 +240,7 @@ class Experiment:
                     path = log_path or log_path_for(self.log_dir, lp.source.stem, self.controller, now)
                     try:
                         log = log_type(path, self.robot.n, self.plant.has_truth, metadata, lossless=not self.on_can,
-                                       extra_topics=(TIMING_TOPIC, FRAMES_TOPIC) if self.on_can else ())
+                                       extra_topics=self.extra_topics, records=records)
                         break
                     except LogExists:
                         if log_path is not None:
@@ -218,6 +255,9 @@ class Experiment:
                     close_log(log, None)
             self.close()  # nothing was enabled yet; release the bus and the emulated arm
             raise
+        run_log = log
+        if self.live is not None:
+            log = self.live.tee(run_log)  # from here on events, timing and frames reach the viewers too
         notes: list[str] = []
         outcome: LoopOutcome | None = None
         switch_interval = sys.getswitchinterval()
@@ -228,7 +268,7 @@ class Experiment:
 
             def tune() -> None:
                 notes.extend(tune_for_realtime(p.realtime.priority, p.realtime.cpu, self.session.realtime_threads(),
-                                               tuple(filter(None, [log.writer_thread()]))))
+                                               tuple(filter(None, [run_log.writer_thread()]))))
                 for note in notes:
                     log.event(0.0, "info", "real-time", note)
                 if p.realtime.gc_freeze:
@@ -255,9 +295,13 @@ class Experiment:
                               f"expected {counts.expected}, missing {counts.missing}, late {counts.late}, "
                               f"malformed {counts.malformed}, foreign {counts.foreign}, "
                               f"send retries {counts.send_retries}")
+                    voltages = getattr(self.plant, "bus_voltage", {})
+                    if voltages:  # motors that report it (Mini Cheetah 7-byte replies): its range over the run
+                        log.event(stopped_at, "info", "bus voltage", ", ".join(
+                            f"joint {j + 1} {lo:.1f}–{hi:.1f} V" for j, (lo, hi) in sorted(voltages.items())))
                     self.session.transport.sink = None
                     self.close()
-                close_log(log, outcome)
+                close_log(run_log, outcome)
         return RunResult(
             profile_name=lp.source.stem,
             controller=self.controller,
@@ -272,7 +316,7 @@ class Experiment:
             simulated_s=outcome.cycles * self.dt,
             replies=None if not self.on_can else self.session.transport.counts,
             notes=notes,
-            log=log,
+            log=run_log,
         )
 
 
@@ -293,6 +337,20 @@ def close_log(log: RunLog, outcome: LoopOutcome | None) -> None:
                            "before the failure") from None
 
 
+def motors_json(joint_names, motors: list[dict]) -> str:
+    """The `motors` record's `joints`: one object per joint, its index (1-based), name and configuration."""
+    import json
+
+    return json.dumps([{"index": j + 1, "name": name, "config": motors[j] if j < len(motors) else {}}
+                       for j, name in enumerate(joint_names)])
+
+
 def frame_record(t: float, direction: str, msg) -> dict:
-    return {"t": t, "dir": direction, "id": msg.arbitration_id, "extended": msg.is_extended_id,
-            "dlc": msg.dlc, "data": bytes(msg.data).hex()}
+    """/can/frames: `t` is when hilctl read or sent the frame; a received frame also carries the
+    interface's own receive timestamp where it gives one (SocketCAN: the kernel's)."""
+    record = {"t": t, "dir": direction, "id": msg.arbitration_id, "extended": msg.is_extended_id,
+              "dlc": msg.dlc, "data": bytes(msg.data).hex(), "fd": msg.is_fd,
+              "brs": msg.bitrate_switch}
+    if direction == "rx" and msg.timestamp:
+        record["rx_timestamp"] = msg.timestamp
+    return record

@@ -55,6 +55,14 @@ class LockstepClock(SimClock):
         self.time.advance_to(self.t0 + self.k * self.dt)
 
 
+class _SteppedTask:
+    def __init__(self, msg: can.Message, period: float, start: float):
+        self.msg, self.period, self.next_at, self.stopped = msg, period, start, False
+
+    def stop(self) -> None:
+        self.stopped = True
+
+
 class LockstepBus(can.BusABC):
     """The host's bus to a lockstep emulated arm. `can_filters` are the host's, applied as a controller's
     acceptance filter would; the device sees every frame the host sends."""
@@ -64,6 +72,7 @@ class LockstepBus(can.BusABC):
         self.channel_info = channel
         self.server: EmulatorServer | None = None
         self.listener = None  # the host transport's frame callback
+        self._periodic: list[_SteppedTask] = []
         time.listeners.append(self._advanced)
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
 
@@ -76,9 +85,24 @@ class LockstepBus(can.BusABC):
             self.listener.on_message_received(msg)
 
     def _advanced(self, t: float) -> None:
+        for task in list(self._periodic):  # what the host sends by itself (a heartbeat), due by now
+            while not task.stopped and task.next_at <= t:
+                self.send(task.msg)
+                task.next_at += task.period
         if self.server is not None:
             self.server.arm.advance_to(t)
             self.server.send_due(t)
+
+    def _send_periodic_internal(self, msgs, period: float, duration=None, autostart: bool = True,
+                                modifier_callback=None) -> _SteppedTask:
+        """A periodic frame on the stepped time (python-can's own would send it from a thread, on the wall
+        clock), the first at once."""
+        msg = msgs[0] if isinstance(msgs, (list, tuple)) else msgs
+        task = _SteppedTask(msg, period, self.time())
+        self._periodic.append(task)
+        self.send(msg)
+        task.next_at += period
+        return task
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self.server is not None:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hilctl.errors import HilctlError, LogError, SafetyFault
-from hilctl.log import TIMING_TOPIC
+from hilctl.log_format import TIMING_TOPIC
 from hilctl.stats import RunStats
 
 
@@ -58,13 +58,24 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
     truth = getattr(plant, "has_truth", False)
     n = obs.q.shape[0]
     row = np.zeros((len(log.fields), n))
+    REF, Y, EST, D, E, S, TAU_C, TAU = (_block(log.fields, *names) for names in ROW_BLOCKS)
+    TRUTH = _block(log.fields, *TRUTH_BLOCK) if truth else None
     tau = np.zeros(n)
     k, t, done = 0, 0.0, 0
+    cycle, written = -1, -1  # the cycle under way, and the last one logged
+
+    def fill_row(ref, y, e, s, tau_c, tau) -> None:
+        row[REF], row[Y], row[EST], row[D] = ref, y, obs.state, parts.inertia_times(obs.q, obs.a)
+        row[E], row[S], row[TAU_C], row[TAU] = e, s, tau_c, tau
+        if truth:
+            row[TRUTH] = plant.truth()
+
     # Stays so only if something unexpected (a bug) escapes the loop; the log still says so.
     reason, fault, interrupted = "aborted by an internal error", True, False
     realtime = getattr(clock, "realtime", False)
     perf = time.perf_counter
-    timing = Timing(parts.n_cycles) if realtime else None
+    # Timed: a real-time loop, or a simulation paced to the wall clock (its lateness is shown, not enforced).
+    timing = Timing(parts.n_cycles) if realtime or getattr(clock, "paced", False) else None
     overruns = 0
     try:  # from here on torque may be enabled: every way out goes through plant.stop()
         if prepare is not None:
@@ -77,6 +88,7 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
         log.event(0.0, "start", "run started", f"{parts.n_cycles} cycles")
         clock.start()
         while (k := clock.k) < parts.n_cycles:
+            cycle = k
             t = clock.now()
             t_read = perf()
             if realtime:
@@ -97,15 +109,13 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
             sup.check(y, obs.qd, e)
             tau = shaper.shape(tau_c, y, obs.qd)
             t_write = perf()
-            # Rows in CYCLE_FIELDS order: references, measurement, estimates, M0·â, e, s, τ_c, τ, truth.
-            row[0:3], row[3], row[4:7], row[7] = ref, y, obs.state, parts.inertia_times(obs.q, obs.a)
-            row[8], row[9], row[10], row[11] = e, s, tau_c, tau
+            fill_row(ref, y, e, s, tau_c, tau)
             if truth:
-                row[12:15] = plant.truth()
-                stats.add(t, q_d - row[12], tau)
+                stats.add(t, q_d - row[TRUTH.start], tau)
             else:
                 stats.add(t, e, tau)
             log.write_cycle(k, t, row)
+            written = k
             done += 1
             if log.failed is not None:
                 raise LogError(f"log writer failed: {log.failed}")
@@ -116,9 +126,10 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
                 log.record(TIMING_TOPIC, t, {"k": k, "t": t, "lateness": clock.lateness, "read": phases[0],
                                              "observe": phases[1], "control": phases[2], "shape": phases[3],
                                              "write": phases[4], "missed": missed})
-                overruns = overruns + 1 if clock.overran else 0
-                if overruns >= sup.max_consecutive_overruns:
-                    raise SafetyFault(f"{overruns} consecutive cycles missed their deadline")
+                if realtime:
+                    overruns = overruns + 1 if clock.overran else 0
+                    if overruns >= sup.max_consecutive_overruns:
+                        raise SafetyFault(f"{overruns} consecutive cycles missed their deadline")
             if progress is not None and k % progress_every == 0:
                 progress(k)
             clock.wait_next()
@@ -127,6 +138,15 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
         reason, fault, interrupted = f"interrupted ({exc or 'Ctrl-C'})", True, True
     except HilctlError as exc:  # a safety fault, a dead log writer, a bus or an arm that refused
         reason, fault = str(exc), True
+        if cycle > written and log.failed is None:
+            # The cycle that tripped the fault is logged too, with the values that tripped it: its
+            # reference, the measurement and estimates as the loop held them, what the controller asked
+            # for on them, and no torque applied (none was sent: the stop sequence follows).
+            ref = traj.sample(t)
+            tau_c, e, s = ctrl.compute(*ref, obs.q, obs.qd, obs.a)
+            fill_row(ref, y, e, s, tau_c, 0.0)
+            log.write_cycle(cycle, t, row)
+            done += 1
         log.event(t, "fault", reason, f"cycle {k}")
     finally:
         with signals_held():  # a second Ctrl-C must not cut the stop sequence short
@@ -136,6 +156,20 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
         progress(done)
     return LoopOutcome(cycles=done, reason=reason, fault=fault, interrupted=interrupted,
                        timing=None if timing is None else timing.summary(getattr(clock, "missed", 0)))
+
+
+# The row's blocks, each a run of consecutive fields of the log's layout filled by one assignment.
+ROW_BLOCKS = (("q_des", "qd_des", "qdd_des"), ("q_meas",), ("q_hat", "qd_hat", "a_hat"), ("d_hat",), ("e",), ("s",),
+              ("tau_ctrl",), ("tau_applied",))
+TRUTH_BLOCK = ("q_true", "qd_true", "d_true")
+
+
+def _block(fields: tuple[str, ...], *names: str) -> slice | int:
+    """Where the named fields sit in a row of the log's layout: an index for one, a slice for a run."""
+    start = fields.index(names[0])
+    if fields[start:start + len(names)] != names:
+        raise ValueError(f"the log's layout does not hold {', '.join(names)} in this order, one after another")
+    return start if len(names) == 1 else slice(start, start + len(names))
 
 
 def compile_kernels(observer, trajectory, controller, supervisor, shaper, n: int) -> None:

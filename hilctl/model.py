@@ -10,6 +10,7 @@ import math
 import os
 import tempfile
 import xml.etree.ElementTree as ET
+from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib import resources
@@ -147,15 +148,19 @@ def _native_stderr():
             lines.extend(sink.read().decode("utf-8", "replace").splitlines())
 
 
-def scaled_copy(model: pin.Model, mass_scale: float, inertia_scale: float) -> pin.Model:
-    """A copy whose link masses and rotational inertias (about each COM) are scaled; COMs stay put."""
+def scaled_copy(model: pin.Model, mass_scale, inertia_scale) -> pin.Model:
+    """A copy whose link masses and rotational inertias (about each COM) are scaled, by one factor or one
+    per link (the body each joint moves); COMs stay put."""
     true = pin.Model(model)
+    links = true.njoints - 1
+    masses = np.broadcast_to(np.asarray(mass_scale, float), links)
+    inertias = np.broadcast_to(np.asarray(inertia_scale, float), links)
     for i in range(1, true.njoints):
         inertia = true.inertias[i]
         true.inertias[i] = pin.Inertia(
-            inertia.mass * mass_scale,
+            inertia.mass * float(masses[i - 1]),
             inertia.lever.copy(),
-            inertia.inertia * inertia_scale,
+            inertia.inertia * float(inertias[i - 1]),
         )
     return true
 
@@ -180,14 +185,32 @@ class Limits:
 
 
 @dataclass(frozen=True)
+class JointFriction:
+    """τ_f = Fv·q̇ + Fc·tanh(q̇/v_c) per joint: the nominal model's friction (an identified one)."""
+
+    viscous: np.ndarray
+    coulomb: np.ndarray
+    velocity: float  # v_c, rad/s
+
+    def torque(self, v: np.ndarray) -> np.ndarray:
+        return self.viscous * v + self.coulomb * np.tanh(v / self.velocity)
+
+    def slope(self, v: np.ndarray) -> np.ndarray:
+        """∂τ_f/∂q̇ per joint."""
+        return self.viscous + self.coulomb / self.velocity * (1.0 - np.tanh(v / self.velocity) ** 2)
+
+
+@dataclass(frozen=True)
 class Robot:
-    """Nominal and true models of one arm, with the joint names and URDF limits."""
+    """Nominal and true models of one arm, with the joint names and URDF limits. `friction`: the
+    nominal model's joint friction, None (none modelled) unless a nominal-model file gives it."""
 
     nominal: pin.Model
     true: pin.Model
     joint_names: tuple[str, ...]
     limits: Limits
     source: Path
+    friction: JointFriction | None = None
 
     @property
     def n(self) -> int:
@@ -198,12 +221,20 @@ def build_robot(
     nominal: pin.Model,
     source: Path,
     armature: np.ndarray,
-    mass_scale: float = 1.0,
-    inertia_scale: float = 1.0,
+    mass_scale=1.0,
+    inertia_scale=1.0,
+    armature_scale=1.0,
+    identified: Callable[[pin.Model, tuple[str, ...]], tuple[pin.Model, JointFriction]] | None = None,
 ) -> Robot:
-    """The nominal model (with rotor armature) and a true copy with scaled masses and inertias."""
+    """The nominal model (with rotor armature) and a true copy with scaled masses, inertias and armature
+    (each a factor, or one per link). identified: gives the controller's nominal model and friction from
+    the URDF's model (a nominal-model file); the true arm stays the URDF's, scaled."""
     nominal = pin.Model(nominal)
     nominal.armature = np.asarray(armature, dtype=float)
     true = scaled_copy(nominal, mass_scale, inertia_scale)
+    true.armature = nominal.armature * np.broadcast_to(np.asarray(armature_scale, float), nominal.nv)
     names = tuple(nominal.names[1:])
-    return Robot(nominal, true, names, Limits.of(nominal), source)
+    friction = None
+    if identified is not None:
+        nominal, friction = identified(nominal, names)
+    return Robot(nominal, true, names, Limits.of(nominal), source, friction)

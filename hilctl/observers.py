@@ -28,10 +28,12 @@ class Dynamics(Protocol):
 
 
 class NominalDynamics:
-    """The nominal arm's forward dynamics through Pinocchio (own Data)."""
+    """The nominal arm's forward dynamics through Pinocchio (own Data); with `friction` (a
+    hilctl.model.JointFriction), q̈ = M0⁻¹(τ − n0 − τ_f(q̇))."""
 
-    def __init__(self, model: pin.Model):
+    def __init__(self, model: pin.Model, friction=None):
         self.model = model
+        self.friction = friction
         self.data = model.createData()
         self.n = model.nv
         self._zero = np.zeros(model.nv)
@@ -41,11 +43,17 @@ class NominalDynamics:
         self._weightless_data = self._weightless.createData()
 
     def accel(self, q, v, tau):
+        if self.friction is not None:
+            tau = tau - self.friction.torque(v)
         return pin.aba(self.model, self.data, q, v, tau)
 
     def accel_derivatives(self, q, v, tau):
-        pin.computeABADerivatives(self.model, self.data, q, v, tau)
-        return self.data.ddq, self.data.ddq_dq, self.data.ddq_dv
+        if self.friction is None:
+            pin.computeABADerivatives(self.model, self.data, q, v, tau)
+            return self.data.ddq, self.data.ddq_dq, self.data.ddq_dv
+        pin.computeABADerivatives(self.model, self.data, q, v, tau - self.friction.torque(v))
+        # ∂q̈/∂q̇ gains −M0⁻¹·diag(∂τ_f/∂q̇); Pinocchio's Minv here is the whole matrix (∂q̈/∂τ).
+        return self.data.ddq, self.data.ddq_dq, self.data.ddq_dv - self.data.Minv * self.friction.slope(v)
 
     def inertia_times(self, q, x):
         """M0(q)·x."""

@@ -25,7 +25,7 @@ from matplotlib.lines import Line2D
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
 
-    from hilctl.log import LogData
+    from hilctl.log_reader import LogData
 
 FIGSIZE = (12.0, 7.0)  # inches
 DPI = 150
@@ -424,3 +424,20 @@ def compare_figures(runs: list[tuple[str, LogData]], out_dir: Path, error_refere
     data = [_Run(label, log, error_reference) for label, log in runs]
     title = "comparison: " + ", ".join(label for label, _ in runs) if runs else "comparison"
     return _figures(data, out_dir, title, float(transient_s))
+
+
+def torque_prediction_figure(t: np.ndarray, measured: np.ndarray, predictions: dict[str, np.ndarray],
+                             names: list[str], path: Path, title: str) -> Path:
+    """`hilctl identify`'s validation: measured torque per joint against each model's prediction."""
+    n = measured.shape[1]
+    fig = _figure(title)
+    axes = _joint_axes(fig, n, names, "τ [N·m]")
+    dashes = ("-", "--", ":", "-.")
+    styles = [dict(color=c, linewidth=1.0, linestyle=ls) for c, ls in zip(RUN_COLORS, dashes, strict=False)]
+    for j, ax in enumerate(axes):
+        _plot(ax, t, measured[:, j], color=REF_COLOR, linewidth=1.6)
+        for style, predicted in zip(styles, predictions.values(), strict=False):
+            _plot(ax, t, predicted[:, j], **style)
+    _legend(fig, [_line("measured", color=REF_COLOR, linewidth=1.6)]
+            + [_line(label, **style) for style, label in zip(styles, predictions, strict=False)])
+    return _save(fig, path.parent, path.name)

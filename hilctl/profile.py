@@ -6,6 +6,7 @@ Unknown keys, wrong types and out-of-range values are a ProfileError naming file
 
 from __future__ import annotations
 
+import copy
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -61,11 +62,57 @@ class Section(BaseModel):
 class RobotConfig(Section):
     urdf: PathText = Field("ur5", description="builtin model name (ur5) or a URDF path, relative to the profile")
     armature: NonNegativePerJoint = Field(0.0, description="reflected rotor inertia per joint (kg·m²)")
+    # A nominal-model file (`hilctl identify` writes one), relative to the profile: the observer's and the
+    # controller's model. The simulated arm stays the URDF's (with plant.uncertainty).
+    nominal: PathText | None = None
+
+
+class Draw(Section):
+    """A value drawn anew for each seed (hilctl.uncertainty): uniform in [lo, hi], or normal with a mean and
+    a standard deviation; per_link: each link (joint) draws its own, else one value for all."""
+
+    uniform: tuple[Signed, Signed] | None = None
+    normal: tuple[Signed, NonNegativeFloat] | None = None
+    per_link: bool = False
+
+    @model_validator(mode="after")
+    def _one_law(self):
+        if (self.uniform is None) == (self.normal is None):
+            raise ValueError("give one of uniform: [lo, hi] or normal: [mean, std]")
+        if self.uniform is not None and not self.uniform[0] <= self.uniform[1]:
+            raise ValueError(f"uniform: [{self.uniform[0]:g}, {self.uniform[1]:g}] needs lo ≤ hi")
+        return self
+
+    def bounds(self) -> tuple[float, float]:
+        """Where the draws fall: the uniform's interval, the normal's mean ± 5 std."""
+        if self.uniform is not None:
+            return self.uniform
+        mean, std = self.normal
+        return mean - 5 * std, mean + 5 * std
 
 
 class Uncertainty(Section):
-    mass_scale: Scale = 1.0
-    inertia_scale: Scale = 1.0
+    """The true arm against the nominal model: numbers, or Draws (a Monte Carlo over the model, per seed)."""
+
+    mass_scale: Scale | Draw = 1.0  # each link's mass
+    inertia_scale: Scale | Draw = 1.0  # each link's rotational inertia about its centre of mass
+    viscous_scale: NonNegativeFloat | Draw = 1.0  # plant.friction.viscous
+    coulomb_scale: NonNegativeFloat | Draw = 1.0  # plant.friction.coulomb
+    armature_scale: NonNegativeFloat | Draw = 1.0  # robot.armature, in the true arm only
+    disturbance_phase: Annotated[float, Field(ge=-100, le=100)] | Draw = 0.0  # rad, added to the sine's argument
+
+    @model_validator(mode="after")
+    def _scales_stay_positive(self):
+        for key in ("mass_scale", "inertia_scale", "viscous_scale", "coulomb_scale", "armature_scale"):
+            value = getattr(self, key)
+            if isinstance(value, Draw):
+                lo, hi = value.bounds()
+                low_ok = lo > 0 if key in ("mass_scale", "inertia_scale") else lo >= 0
+                if not low_ok or hi > 100:
+                    raise ValueError(f"{key}: draws may fall in [{lo:g}, {hi:g}]; a scale must stay in "
+                                     f"{'(0' if key in ('mass_scale', 'inertia_scale') else '[0'}, 100]"
+                                     " (a normal's mean ± 5 std included)")
+        return self
 
 
 class Friction(Section):
@@ -91,6 +138,9 @@ class BusConfig(Section):
     bitrate: Annotated[int, Field(gt=0, le=8_000_000)] = 1_000_000
     max_load: Annotated[float, Field(gt=0, le=1)] = 0.8  # leave room for SDO, heartbeat, retransmissions
     reply_timeout_s: Annotated[float, Field(gt=0, le=10)] | None = None  # None: half the control period
+    fd: bool = False  # CAN FD frames (ISO 11898-1:2015); the drivers' payloads stay the same
+    data_bitrate: Annotated[int, Field(gt=0, le=16_000_000)] | None = None  # FD: the data phase's bit rate
+    bitrate_switch: bool = True  # FD: the data phase at data_bitrate (BRS); false: all at bitrate
     host: str = "127.0.0.1"  # interface socketcand: the server's address (`hilctl emulate` serves here)
     port: Annotated[int, Field(ge=1, le=65535)] = 29536  # interface socketcand: its TCP port
 
@@ -118,7 +168,13 @@ class EmulatorFaults(Section):
 
 class EmulatorConfig(Section):
     physics_rate_hz: Annotated[float, Field(gt=0, le=20_000)] = 1000.0
-    watchdog_s: Annotated[float, Field(gt=0, le=60)] = 0.1  # motors disable themselves when commands stop this long
+    # Whether the emulated motors are configured for CAN FD (they answer in FD frames) or classic CAN;
+    # None: as the bus (bus.fd). Set it apart from bus.fd to rehearse a motor configured for the other.
+    fd: bool | None = None
+    # The emulated motors' own configuration as they leave the factory, by the `motors` record's field names
+    # (one value, or one per joint), e.g. v_max: [8, 8, 8, 30, 30, 10] or ctrl_mode: 2; the driver checks
+    # the names. Their watchdog starts off (timeout_s 0), as real motors ship: the host sets it.
+    motor_config: dict[Name, per_joint(Signed)] = {}
     faults: EmulatorFaults = EmulatorFaults()
 
 
@@ -200,6 +256,22 @@ class SafetyConfig(Section):
     max_missed_periods: Count = 10  # periods lost before one cycle (a stall): a fault
 
 
+class IdentifyConfig(Section):
+    """`hilctl identify`: the excitation (a Fourier series per joint) and the estimate."""
+
+    period_s: Annotated[float, Field(gt=0, le=3600)] = 10.0  # the series' fundamental period
+    periods: Annotated[int, Field(ge=1, le=100)] = 2  # identification run: whole periods
+    harmonics: Annotated[int, Field(ge=1, le=20)] = 5
+    amplitude: Annotated[float, Field(gt=0, le=10)] = 1.0  # rad, largest displacement from the start pose
+    speed: Annotated[float, Field(gt=0, le=1)] = 0.5  # largest |q̇| as a fraction of the velocity limit
+    torque_margin: Annotated[float, Field(ge=0, lt=1)] = 0.5  # nominal |τ| ≤ (1 − margin)·torque limit
+    filter_hz: Annotated[float, Field(gt=0, le=1e4)] | None = None  # None: 5 × the top harmonic
+    # rad/s, sign(q̇) smoothed as tanh(q̇/this); None: the one of COULOMB_VELOCITIES that fits best
+    coulomb_velocity: Annotated[float, Field(gt=0, le=10)] | None = None
+    candidates: Annotated[int, Field(ge=1, le=10_000)] = 40  # random coefficient sets tried
+    refinements: Annotated[int, Field(ge=0, le=10_000)] = 60  # local-search steps from the best
+
+
 class LogConfig(Section):
     dir: PathText = "logs"
 
@@ -223,6 +295,7 @@ class Profile(Section):
     driver: DriverConfig = DriverConfig()
     realtime: RealtimeConfig = RealtimeConfig()
     emulator: EmulatorConfig = EmulatorConfig()
+    identify: IdentifyConfig = IdentifyConfig()
 
     def observer_for(self, controller: str) -> str:
         return PRESETS[controller].observer if self.observer.kind == "auto" else self.observer.kind
@@ -438,7 +511,7 @@ def _apply(data: dict[str, Any], keys: list[str], value: Any, label: str) -> Non
     node[keys[-1]] = value
 
 
-_UNION_TAGS = ("function-", "literal", "list[", "float", "int", "constrained-", "union[")
+_UNION_TAGS = ("function-", "literal", "list[", "float", "int", "constrained-", "union[", "Draw")
 
 
 def _clean(loc: tuple) -> list[str]:
@@ -451,7 +524,9 @@ def _describe(exc: ValidationError, path: Path, overridden: dict[str, str]) -> s
     first = _clean(errors[0]["loc"])
     # A per-joint value is `number | list of numbers`, so pydantic reports a failure per branch; of
     # those on the first field, the deepest is the specific one (the bad element, not "not a number").
-    err = max((e for e in errors if _clean(e["loc"])[:len(first)] == first), key=lambda e: len(e["loc"]))
+    # Of two branches as deep, a rule's own message (a Draw's bounds) says more than "not a number".
+    err = max((e for e in errors if _clean(e["loc"])[:len(first)] == first),
+              key=lambda e: (len(e["loc"]), e["type"] == "value_error"))
     loc = _clean(err["loc"])
     key = ".".join(p for p in loc if not p.isdigit()) or "(top level)"
     index = next((p for p in loc if p.isdigit()), None)
@@ -483,7 +558,13 @@ def load_profile(
     """Load, apply `--set` overrides, then CLI options ({dotted key: (flag as typed, value)}; a None
     value means not given)."""
     path = find_profile(name_or_path)
-    data = _read_with_bases(path, ())
+    return profile_from_data(_read_with_bases(path, ()), path, overrides, options)
+
+
+def profile_from_data(data: dict[str, Any], path: Path, overrides: list[str] = (),
+                      options: dict[str, tuple[str, Any]] | None = None) -> LoadedProfile:
+    """A profile's mapping (read from `path`, or a log's record of it) under overrides, as load_profile."""
+    data = copy.deepcopy(data)  # the overrides write into nested sections
     overridden: dict[str, str] = {}
     for text in overrides:
         keys, value = parse_override(text)

@@ -110,7 +110,9 @@ def report_view(r: RunReport) -> Group:
         header.add_row(key, value)
     parts = [header, _metric_table("tracking and torque", r.joint_names, r.metrics, METRICS)]
     if r.observer is not None:
-        parts.append(_metric_table("observer estimation error (against ground truth)", r.joint_names,
+        against = ("the nominal model's inverse-dynamics residual" if r.observer_reference == "d_residual"
+                   else "ground truth")
+        parts.append(_metric_table(f"observer estimation error (against {against})", r.joint_names,
                                    r.observer, OBSERVER_METRICS))
     events = Table(title="events", title_justify="left")
     for col in ("t (s)", "kind", "reason", "detail"):
@@ -154,19 +156,30 @@ def preflight_table(rows, session, load: float, profile) -> Table:
     where = session.describe()
     table = Table(title=f"preflight · {where} · bus load {load:.0%} at {profile.rate_hz:g} Hz "
                         f"(≤ {profile.bus.max_load:.0%} allowed)", title_justify="left")
-    for col in ("joint", "answers", "q (rad)", "within limits", "fault"):
+    for col in ("joint", "answers", "q (rad)", "within limits", "fault", "motor's watchdog"):
         table.add_column(col)
     for i, r in enumerate(rows):
         table.add_row(f"{i + 1} {shown(short_joint(r.joint))}", "yes" if r.answered else "[red]no[/red]",
                       "—" if not r.answered else f"{r.q:+.4f}",
-                      "yes" if r.within_limits else "[red]no[/red]", shown(r.fault or "none"))
+                      "yes" if r.within_limits else "[red]no[/red]", shown(r.fault or "none"), watchdog_cell(r.config))
     return table
+
+
+def watchdog_cell(config: dict | None) -> str:
+    """The motor's own watchdog as the configuration lock read it back (`hilctl motors` shows the rest)."""
+    if not config:
+        return "—"
+    if config.get("timeout_s"):
+        return f"{config['timeout_s'] * 1e3:g} ms"
+    return "[yellow]" + shown(config.get("watchdog", "none")) + "[/yellow]"
 
 
 def timing_table(result) -> Table:
     """Lateness of the real-time loop and what came back over the bus."""
     t = result.outcome.timing
-    table = Table(title="real-time loop", title_justify="left", show_header=False)
+    # Only a CAN run has replies; a simulation with timing was paced to the wall clock (a live view).
+    title = "real-time loop" if result.replies is not None else "simulation paced to the wall clock"
+    table = Table(title=title, title_justify="left", show_header=False)
     table.add_column("what", style="bold")
     table.add_column("value")
     if t.get("cycles"):
@@ -177,4 +190,26 @@ def timing_table(result) -> Table:
     if c is not None:
         table.add_row("replies", f"{c.success_rate:.2%} of {c.expected} ({c.missing} missing, {c.late} late, "
                                  f"{c.malformed} malformed)")
+    return table
+
+
+def identification_table(result) -> Table:
+    """`hilctl identify`'s validation: torque prediction error per joint, identified and original model."""
+    v, est = result.validation, result.estimate
+    table = Table(
+        title=f"validation on a second trajectory ({len(v.t)} samples) · fit on {result.samples} samples, "
+              f"weighted cond {est.condition:.1f}",
+        title_justify="left",
+        caption=f"τ filtered at {result.filter_hz:g} Hz; error = RMS(τ predicted − τ measured)",
+        caption_justify="left",
+    )
+    table.add_column("joint", no_wrap=True)
+    for header in ("RMS τ\nN·m", "identified\nN·m", "identified\n% of RMS τ", "original\nN·m",
+                   "original\n% of RMS τ", "fit residual\nN·m"):
+        table.add_column(header, justify="right")
+    rms, ident, orig = v.torque_rms, v.rms(v.identified), v.rms(v.original)
+    for i, name in enumerate(result.plan.robot.joint_names):
+        table.add_row(f"{i + 1} {shown(short_joint(name))}", f"{rms[i]:.3f}", f"{ident[i]:.3f}",
+                      f"{100 * ident[i] / rms[i]:.2f}", f"{orig[i]:.3f}", f"{100 * orig[i] / rms[i]:.2f}",
+                      f"{est.residual_rms[i]:.3f}")
     return table

@@ -13,7 +13,7 @@ import numpy as np
 import yaml
 
 from hilctl.errors import HilctlError
-from hilctl.log import LogData
+from hilctl.log_reader import LogData
 
 # Per-joint metrics, in the order they are shown; all "lower is better" (improvements are reductions).
 METRICS: dict[str, str] = {
@@ -99,6 +99,7 @@ class RunReport:
     observer: dict[str, np.ndarray] | None
     events: list[dict] = field(default_factory=list)
     timing: dict[str, float] | None = None  # real-time runs: lateness (s) and missed periods
+    observer_reference: str | None = None  # "truth", or "d_residual" (a replayed hardware log), or None
 
     @property
     def faults(self) -> list[dict]:
@@ -121,6 +122,7 @@ class RunReport:
             "band_rad": self.band_rad,
             "metrics": arr(self.metrics),
             "observer": None if self.observer is None else arr(self.observer),
+            "observer_reference": self.observer_reference,
             "timing": self.timing,
             "events": self.events,
             "faults": self.faults,
@@ -134,7 +136,7 @@ def _config(meta: dict[str, str], t: np.ndarray) -> dict[str, str]:
     except yaml.YAMLError:
         pass
     keys = ("profile_name", "controller", "observer", "seed", "duration_s", "rate_hz", "plant",
-            "hilctl_version", "pinocchio_version")
+            "hilctl_version", "pinocchio_version", "replay_of", "open_loop")
     config = {k: meta[k] for k in keys if k in meta}
     if "plant" not in config and isinstance(profile, dict):
         config["plant"] = str((profile.get("plant") or {}).get("kind", "unknown"))
@@ -179,15 +181,22 @@ def analyse(log: LogData, transient_s: float | None = None, band_rad: float = 1e
         "tau_variation_per_s": total_variation_per_s(t, tau),
         "time_at_limit_s": time_at_limit(t, tau, _floats(meta.get("torque_limit"), n), dt),
     }
-    observer = None
+    observer, observer_reference = None, None
     if truth:
         d_err = f["d_hat"] - f["d_true"]
+        observer_reference = "truth"
         observer = {
             "rms_q_error": rms(f["q_hat"] - f["q_true"]),
             "rms_qd_error": rms(f["qd_hat"] - f["qd_true"]),
             "rms_d_error": rms(d_err),
             "rms_d_error_after": rms(d_err[after]),
         }
+    elif "d_residual" in f:  # a replayed hardware log: d̂ against the nominal model's residual, where it exists
+        d_err = f["d_hat"] - f["d_residual"]
+        known = np.isfinite(d_err).all(axis=1)
+        observer_reference = "d_residual"
+        observer = {"rms_q_error": np.full(n, np.nan), "rms_qd_error": np.full(n, np.nan),
+                    "rms_d_error": rms(d_err[known]), "rms_d_error_after": rms(d_err[known & after])}
     timing = None
     if log.timing:
         late = log.timing["lateness"]
@@ -209,6 +218,7 @@ def analyse(log: LogData, transient_s: float | None = None, band_rad: float = 1e
         band_rad=band_rad,
         metrics=metrics,
         observer=observer,
+        observer_reference=observer_reference,
         events=list(log.events),
         timing=timing,
     )

@@ -22,7 +22,7 @@ from rich.text import Text
 from hilctl.errors import HilctlError
 from hilctl.render import SHOWN, short_joint
 from hilctl.report import METRICS, OBSERVER_METRICS
-from hilctl.sweep import MANIFEST, POINTS, TABLE, columns, read_manifest, read_rows
+from hilctl.sweep_folder import MANIFEST, POINTS, TABLE, columns, read_manifest, read_rows
 from hilctl.text import plain, shown
 
 AGGREGATES = ("mean", "max")  # over joints; or a joint's number or name
@@ -143,13 +143,16 @@ def _sort_key(value: str):
     return (0, number, "") if isinstance(number, (int, float)) else (1, 0, value)
 
 
-def summarise(folder: Path, metric: str = "mean_abs_e_after", joint: str = "mean") -> SweepSummary:
+def summarise(folder: Path, metric: str | None = None, joint: str = "mean") -> SweepSummary:
+    """metric None: mean_abs_e_after, or for a replay sweep (which tunes an observer) rms_d_error_after."""
     manifest = read_manifest(folder)
+    if metric is None:
+        metric = "rms_d_error_after" if manifest.get("replay_of") else "mean_abs_e_after"
     if metric not in METRICS and metric not in OBSERVER_METRICS:
         raise HilctlError(f"--metric {metric}: unknown; one of {', '.join([*METRICS, *OBSERVER_METRICS])}")
     joints = list(manifest["joints"])
     joint = _joint_choice(joint, joints)
-    header = columns(list(manifest["params"]), len(joints))
+    header = columns(list(manifest["params"]), len(joints), list(manifest.get("draws") or []))
     rows, ignored = _usable_rows(folder, manifest, [dict(zip(header, r, strict=True))
                                                     for r in read_rows(folder / TABLE, header)])
     if not rows:

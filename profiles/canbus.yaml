@@ -71,4 +71,3 @@ realtime:
 
 emulator:
   physics_rate_hz: 1000
-  watchdog_s: 0.1

@@ -32,14 +32,14 @@ class Call:
 def invoke(*args: str, cwd: Path | None = None, stdout=None) -> Call:
     """`hilctl ARGS` in this process: hilctl.cli.main() with argv, cwd, stdout and stderr swapped, and
     everything main() changes (signal handlers, logging) put back afterwards."""
-    from hilctl import cli
+    from hilctl import cli, cli_app
 
     saved_signals = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     root = logging.getLogger()
     saved_handlers, saved_level = root.handlers[:], root.level
     saved_argv, saved_cwd = sys.argv, os.getcwd()
-    saved_widths = cli.console._width, cli.err_console._width
-    cli.console._width = cli.err_console._width = 250  # as the programs get COLUMNS=250
+    saved_widths = cli_app.console._width, cli_app.err_console._width
+    cli_app.console._width = cli_app.err_console._width = 250  # as the programs get COLUMNS=250
     out, err = io.StringIO(), io.StringIO()
     code = None
     try:
@@ -54,7 +54,7 @@ def invoke(*args: str, cwd: Path | None = None, stdout=None) -> Call:
     finally:
         sys.argv = saved_argv
         os.chdir(saved_cwd)
-        cli.console._width, cli.err_console._width = saved_widths
+        cli_app.console._width, cli_app.err_console._width = saved_widths
         for s, handler in saved_signals.items():
             signal.signal(s, handler)
         root.handlers[:] = saved_handlers

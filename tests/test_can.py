@@ -25,7 +25,7 @@ import pytest
 from hilctl.canrun import can_interfaces_available
 from hilctl.errors import ProfileError
 from hilctl.experiment import Experiment
-from hilctl.log import read_log
+from hilctl.log_reader import read_log
 from hilctl.profile import load_profile
 from hilctl.report import analyse
 
@@ -104,8 +104,11 @@ def test_a_joint_that_stops_answering_stops_the_run_safely(tmp_path):
     assert [e["kind"] for e in log.events][:3] == ["start", "fault", "stop"]
     rx3 = [f["t"] for f in frames(result.log_path) if f["dir"] == "rx" and f["id"] == 0x13]  # MST_ID 3
     # The last reply came in the last exchange before 0.5 s; three exchanges without it follow, the
-    # third of which faults before its cycle is logged: the last logged cycle is two periods after it.
-    assert log.t[-1] - max(rx3) == pytest.approx(2 * PERIOD, abs=1e-9)
+    # third of which faults. That cycle is logged too, the last, with no torque applied.
+    assert log.t[-1] - max(rx3) == pytest.approx(3 * PERIOD, abs=1e-9)
+    fault = next(e for e in log.events if e["kind"] == "fault")
+    assert fault["detail"] == f"cycle {log.k[-1]}" and fault["t"] == log.t[-1]
+    assert np.all(log.fields["tau_applied"][-1] == 0) and np.any(log.fields["tau_applied"][-2] != 0)
     assert disabled_ids(result.log_path) == {1, 2, 3, 4, 5, 6}
 
 
@@ -140,8 +143,28 @@ def test_a_rate_the_bus_cannot_carry_is_refused_with_what_would_fit(tmp_path):
     with pytest.raises(ProfileError) as err:
         Experiment(load_profile("canbus", [f"log.dir={tmp_path}", "rate_hz=1000"]), "e-e-nftsmc", emulate=True)
     msg = str(err.value)
-    assert "--set rate_hz=1000" in msg and "162%" in msg and "at most 494 Hz" in msg
+    assert "--set rate_hz=1000" in msg and "162%" in msg and "at most 493 Hz" in msg
     assert not list(tmp_path.glob("*.mcap"))
+
+
+def test_the_cia402_hosts_heartbeat_counts_in_the_bus_load(tmp_path):
+    """The host's heartbeat goes out beside the cycles (one data byte: 44 + 8 + 3 + 10 stuff bits = 65 at
+    worst) every quarter of the drives' consumer time, 63 ms (25 periods of 2.5 ms, rounded up to a
+    millisecond): 65 · 2.5 / 15.75 = 10.32 bits of each 400 Hz cycle, on top of its 1435. So at 80 % of
+    1 Mbit/s, 553 Hz fits (800000 / 1445.3), where 557 Hz would without the heartbeat."""
+    from hilctl.canrun import bits_per_cycle, make_driver
+
+    lp = load_profile("canbus-cia402")
+    host = make_driver(lp, 6)
+    assert host.bits_per_cycle() == 1435
+    assert bits_per_cycle(lp, host) == pytest.approx(1435 + 65 * 2.5 / 15.75, abs=1e-9)
+    for rate, fits in ((553, True), (555, False)):
+        sets = [f"log.dir={tmp_path}", f"rate_hz={rate}", "bus.reply_timeout_s=0.0016"]
+        if fits:
+            Experiment(load_profile("canbus-cia402", sets), "e-e-nftsmc", emulate="lockstep").close()
+        else:
+            with pytest.raises(ProfileError, match="at most 553 Hz"):
+                Experiment(load_profile("canbus-cia402", sets), "e-e-nftsmc", emulate="lockstep")
 
 
 def test_the_emulated_motors_disable_themselves_when_commands_stop():
@@ -169,6 +192,7 @@ def test_the_emulated_motors_disable_themselves_when_commands_stop():
 # --- the emulated arm in its own process, on the wall clock ----------------------------------------------
 
 
+@pytest.mark.wallclock
 def test_the_emulated_arm_in_its_own_process_tracks_on_the_wall_clock(tmp_path):
     """The form `hilctl run --emulate` uses: a child process serving socketcand on 127.0.0.1 (SocketCAN where a
     vcan0 is up), python-can's socketcand client in the run. 2 s at 100 Hz (see WALL_CLOCK): the run
@@ -189,6 +213,7 @@ def test_the_emulated_arm_in_its_own_process_tracks_on_the_wall_clock(tmp_path):
     assert timing["max"] == pytest.approx(result.outcome.timing["max"])
 
 
+@pytest.mark.wallclock
 def test_the_emulated_arm_on_python_cans_virtual_bus_in_this_process(tmp_path):
     """`--emulate --interface virtual`: the arm on a thread of the run's own process (for tests that want no
     second process; it shares the loop's interpreter, so only at a rate like WALL_CLOCK's)."""
@@ -200,6 +225,7 @@ def test_the_emulated_arm_on_python_cans_virtual_bus_in_this_process(tmp_path):
     assert disabled_ids(result.log_path) == {1, 2, 3, 4, 5, 6}
 
 
+@pytest.mark.wallclock
 def test_the_emulated_arm_process_dies_with_its_parent(tmp_path):
     """A host killed with SIGKILL leaves no emulator behind: the child gets the kernel's parent-death signal
     (and would see its stdin close). Waits for the child's readiness line, never a fixed time."""
@@ -223,6 +249,7 @@ def test_the_emulated_arm_process_dies_with_its_parent(tmp_path):
     pytest.fail("the emulated arm outlived its parent")
 
 
+@pytest.mark.wallclock
 def test_hilctl_emulate_serves_a_run_in_another_terminal(tmp_path):
     """`hilctl emulate` (socketcand on 127.0.0.1, here on a free port) and `hilctl run --interface socketcand`
     as two commands: the run passes the preflight, completes, and the emulator stops cleanly on Ctrl-C."""
@@ -269,6 +296,7 @@ def running_emulated(tmp_path, min_bytes: int, *overrides: str) -> subprocess.Po
     return proc
 
 
+@pytest.mark.wallclock
 def test_ctrl_c_mid_run_disables_the_motors_and_closes_the_log(tmp_path):
     """`hilctl run --emulate` interrupted once its loop runs (the log holds a chunk of cycles: the readiness
     signal): exit 130, a complete log whose stop event says interrupted, a disable frame for every motor."""
@@ -283,12 +311,15 @@ def test_ctrl_c_mid_run_disables_the_motors_and_closes_the_log(tmp_path):
     assert disabled_ids(path) == {1, 2, 3, 4, 5, 6}
 
 
+@pytest.mark.wallclock
 def test_a_stopped_hilctl_run_resumes_into_the_stop_sequence(tmp_path):
     """`hilctl run --emulate` frozen with SIGSTOP for 2 s (the emulated arm, in its own process, goes on; its
     motors' watchdog is set out of the way, so what stops them is hilctl): on SIGCONT the next cycle is a
     stall fault before its exchange, the stop sequence disables every motor, and no command computed before
     the freeze is sent after it. The 2 s are the stimulus, not a wait."""
-    proc = running_emulated(tmp_path, 200_000, "emulator.watchdog_s=10")
+    # The stall is what is tested: the tracking-error fault is moved out of its way too (on a machine both
+    # slow and busy a wrist's error passed the profile's 0.2 rad before the freeze; tracking has its own tests).
+    proc = running_emulated(tmp_path, 200_000, "driver.params.watchdog_s=10", "safety.max_tracking_error=1.0")
     os.kill(proc.pid, signal.SIGSTOP)
     time.sleep(2.0)
     os.kill(proc.pid, signal.SIGCONT)
@@ -362,7 +393,7 @@ def test_a_full_transmit_queue_is_retried_with_bounded_back_off():
     from hilctl.plants.can import SEND_RETRIES, BusError, CanTransport, ReplyCounts
 
     transport = CanTransport.__new__(CanTransport)  # the send path only: no bus
-    transport.sink, transport.counts = None, ReplyCounts()
+    transport.sink, transport.counts, transport.fd = None, ReplyCounts(), False
     transport.bus = _FlakyBus(full=2)
     msg = can.Message(arbitration_id=1, data=b"\x00" * 8, is_extended_id=False)
     transport.send([msg])

@@ -23,7 +23,9 @@ from mcap.reader import make_reader
 
 from hilctl import __version__ as HILCTL_VERSION
 from hilctl.controllers import PRESETS
-from hilctl.log import CYCLE_FIELDS, CYCLE_TOPIC, EVENT_TOPIC, METADATA_NAME, TRUTH_FIELDS, read_log
+from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
+from hilctl.log_format import CYCLE_TOPIC, EVENT_TOPIC, METADATA_NAME
+from hilctl.log_reader import read_log
 
 HILCTL = Path(sys.executable).with_name("hilctl")
 PAPER_CONTROLLERS = ["nftsmc", "e-nftsmc", "e-e-nftsmc"]
@@ -385,8 +387,10 @@ def test_a_safety_fault_stops_the_run_and_is_in_the_log(tmp_path):
     assert kinds == ["start", "fault", "stop"]
     fault = log.events[1]
     assert "tracking error" in fault["reason"] and fault["reason"] == log.events[2]["reason"]
-    # The last logged cycle is the one before the fault: its error was still inside the limit.
-    assert np.max(np.abs(log.fields["e"][-1])) <= 0.001
+    # The last logged cycle is the one that tripped the fault, with the error that tripped it and no
+    # torque applied; every cycle before it was inside the limit.
+    assert np.max(np.abs(log.fields["e"][-1])) > 0.001 and np.all(np.abs(log.fields["e"][:-1]) <= 0.001)
+    assert np.all(log.fields["tau_applied"][-1] == 0) and fault["detail"] == f"cycle {log.k[-1]}"
 
 
 def test_hilctl_emulate_serves_until_interrupted(tmp_path):
@@ -433,21 +437,21 @@ class _Exp:
 def test_torque_on_a_real_bus_needs_consent(monkeypatch):
     import typer
 
-    from hilctl import cli
+    from hilctl import cli_run
     from hilctl.errors import HilctlError
 
     monkeypatch.setattr(typer, "confirm", lambda *a, **k: False)
     exp = _Exp(_Session(consent=True))
     with pytest.raises(HilctlError, match="no consent"):
-        cli._preflight(exp, yes=False)
+        cli_run.preflight(exp, yes=False)
     assert exp.closed
     monkeypatch.setattr(typer, "confirm", lambda *a, **k: pytest.fail("--yes must not prompt"))
-    cli._preflight(_Exp(_Session(consent=True)), yes=True)
-    cli._preflight(_Exp(_Session(consent=False)), yes=False)  # the in-process virtual bus: no prompt
+    cli_run.preflight(_Exp(_Session(consent=True)), yes=True)
+    cli_run.preflight(_Exp(_Session(consent=False)), yes=False)  # the in-process virtual bus: no prompt
 
 
 def test_a_failed_preflight_refuses_torque_even_with_yes():
-    from hilctl import cli
+    from hilctl import cli_run
     from hilctl.canrun import PreflightRow
     from hilctl.errors import HilctlError
 
@@ -457,16 +461,16 @@ def test_a_failed_preflight_refuses_torque_even_with_yes():
                                  PreflightRow("c_joint", False, float("nan"), False, None)]
     exp = _Exp(session)
     with pytest.raises(HilctlError, match="preflight failed for b_joint, c_joint"):
-        cli._preflight(exp, yes=True)
+        cli_run.preflight(exp, yes=True)
     assert exp.closed
 
 
 def test_a_bus_where_nothing_answers_refuses_torque():
-    from hilctl import cli
+    from hilctl import cli_run
     from hilctl.canrun import PreflightRow
     from hilctl.errors import HilctlError
 
     session = _Session(consent=True)
     session.preflight = lambda: [PreflightRow(f"j{i}_joint", False, float("nan"), False, None) for i in range(6)]
     with pytest.raises(HilctlError, match="preflight failed"):
-        cli._preflight(_Exp(session), yes=True)
+        cli_run.preflight(_Exp(session), yes=True)

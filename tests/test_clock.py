@@ -3,6 +3,7 @@ burst to catch up, and a stall is a fault before anything is sent. No test here 
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from hilctl.clock import RealTimeClock
@@ -119,10 +120,10 @@ def test_a_stalled_loop_stops_the_run_before_the_stale_command_goes_out(tmp_path
     import orjson
 
     from hilctl.experiment import Experiment
-    from hilctl.log import read_log
+    from hilctl.log_reader import read_log
     from hilctl.profile import load_profile
 
-    lp = load_profile("canbus", [f"log.dir={tmp_path}", "duration_s=1.0", "emulator.watchdog_s=10"])
+    lp = load_profile("canbus", [f"log.dir={tmp_path}", "duration_s=1.0", "driver.params.watchdog_s=10"])
     exp = Experiment(lp, "e-e-nftsmc", emulate="lockstep")
     clock = exp.parts["clock"]
 
@@ -140,12 +141,15 @@ def test_a_stalled_loop_stops_the_run_before_the_stale_command_goes_out(tmp_path
     exp.parts["clock"] = Freezes()
     result = exp.run()
     assert result.outcome.fault and "the loop stalled" in result.outcome.reason
-    assert result.outcome.cycles == 100
+    # 100 cycles, then the one that found the stall: logged, with no torque applied and nothing exchanged.
+    assert result.outcome.cycles == 101
+    log = read_log(result.log_path)
+    assert log.k[-1] == 100 and np.all(log.fields["tau_applied"][-1] == 0)
     with open(result.log_path, "rb") as f:
         sent = [orjson.loads(m.data) for _, _, m in mcap.reader.make_reader(f).iter_messages(topics=["/can/frames"])]
     tx = [f for f in sent if f["dir"] == "tx"]
     # After the 100th cycle: the stop sequence's zero-torque commands and disables only (6 + 6 frames).
-    last_cycle_t = read_log(result.log_path).t[-1]
+    last_cycle_t = log.t[-2]
     after = [f for f in tx if f["t"] > last_cycle_t + 1e-9]
     zero_torque = "7fff7ff0000007ff"  # p and v mid-range, kp = kd = 0, τ mid-range (0 N·m)
     assert [f["data"] for f in after] == [zero_torque] * 6 + ["fffffffffffffffd"] * 6, after

@@ -11,6 +11,7 @@ import struct
 import can
 import numpy as np
 import pytest
+from canopen.profiles.p402 import State402
 from hilctl_drivers import cia402, mit
 from hilctl_drivers.mit import Ranges, float_to_uint, pack_command, pack_reply, unpack_command, unpack_reply
 from hypothesis import HealthCheck, example, given, settings
@@ -149,11 +150,11 @@ def test_damiao_reply_round_trip(r, data, motor_id, code, temps):
 
 
 @fast(200)
-@given(r=ranges_st, data=st.data(), dlc=st.sampled_from([6, 8]), motor_id=st.integers(0, 0x7FF),
-       code=st.integers(0, 0x1FF), temp=st.floats(-1e6, 1e6))
-def test_classic_reply_round_trip(r, data, dlc, motor_id, code, temp):
+@given(r=ranges_st, data=st.data(), dlc=st.sampled_from([6, 7, 8]), motor_id=st.integers(0, 0x7FF),
+       code=st.integers(0, 0x1FF), temp=st.floats(-1e6, 1e6), volts=st.floats(-10, 60))
+def test_classic_reply_round_trip(r, data, dlc, motor_id, code, temp, volts):
     p, v, tau = (data.draw(st.floats(*bounds(r, f)), label=f) for f in ("p", "v", "t"))
-    frame = pack_reply(motor_id, p, v, tau, r, "classic", code=code, temperatures=(temp,), dlc=dlc)
+    frame = pack_reply(motor_id, p, v, tau, r, "classic", code=code, temperatures=(temp,), dlc=dlc, bus_voltage=volts)
     assert len(frame) == dlc
     rep = unpack_reply(frame, r, "classic")
     assert rep.motor_id == motor_id & 0xFF
@@ -161,6 +162,10 @@ def test_classic_reply_round_trip(r, data, dlc, motor_id, code, temp):
         assert rep.code == code & 0xFF and rep.temperatures == (float(min(max(int(temp), 0), 255)),)
     else:
         assert rep.code == 0 and rep.temperatures == ()
+    if dlc == 7:  # 8 bits over 0..40 V: within half a step, clamped to the range
+        assert abs(rep.bus_voltage - min(max(volts, 0.0), 40.0)) <= 20 / 255 + 1e-9
+    else:
+        assert rep.bus_voltage is None
     for field, x, y in (("p", p, rep.p), ("v", v, rep.v), ("t", tau, rep.tau)):
         assert_truncated_round_trip(x, y, *bounds(r, field), BITS[field])
 
@@ -453,7 +458,7 @@ def test_cia402_statusword_fault_follows_the_fault_bit(sw, joint):
     _, state = cia_driver().decode(tpdo1(NODES[joint], sw, 0, 0))
     assert state.status == sw
     assert (state.fault is not None) == bool(sw & 0x0008)
-    assert cia402.state_of(sw) in {name for _, _, name in cia402._SW_STATES} | {cia402.UNKNOWN}
+    assert cia402.state_of(sw) in set(State402.SW_MASK) | {cia402.UNKNOWN}
     if sw & 0x0008:  # fault bit → FAULT or FAULT REACTION ACTIVE, never OPERATION ENABLED
         assert cia402.state_of(sw) in (cia402.FAULT, cia402.FAULT_REACTION_ACTIVE, cia402.UNKNOWN)
 
@@ -550,7 +555,7 @@ def test_mit_decode_never_crashes(variant, running, data):
 @fast(200)
 @given(data=st.binary(max_size=16), variant=st.sampled_from(mit.VARIANTS), r=ranges_st)
 def test_mit_unpack_reply_rejects_wrong_lengths_with_a_typed_error(data, variant, r):
-    allowed = (8,) if variant == "damiao" else (6, 8)
+    allowed = (8,) if variant == "damiao" else (6, 7, 8)
     if len(data) in allowed:
         rep = unpack_reply(data, r, variant)
         assert -r.p_max <= rep.p <= r.p_max and -r.v_max <= rep.v <= r.v_max and -r.t_max <= rep.tau <= r.t_max

@@ -28,7 +28,7 @@ from hilctl_drivers.cia402 import (
     torque_to_permille,
 )
 
-from hilctl.driver import DecodeError, Device, Driver, DriverError, JointState, load
+from hilctl.driver import DecodeError, Device, Driver, DriverError, JointState, MotorConfigMismatch, load
 from hilctl.errors import SafetyFault
 
 N = 6
@@ -335,6 +335,9 @@ class FakeTransport:
             self.bus.send(msg)
             self.sent.append(msg)
 
+    def send_periodic(self, msg, period_s):
+        return self.bus.send_periodic(msg, period_s)
+
     def collect(self, driver, expected, timeout_s):
         deadline = time.monotonic() + timeout_s
         states: dict[int, JointState] = {}
@@ -400,8 +403,15 @@ class Rig:
             self.transport.close()
 
 
+# The emulated drives answer from threads of this process: on a busy machine an SDO answer can take longer
+# than canopen's 0.3 s, which these tests are not about (a real drive answers in milliseconds). The test of a
+# silent drive sets canopen's own timeout back.
+SDO_TIMEOUT_S = 5.0
+
+
 @pytest.fixture
-def rigs():
+def rigs(monkeypatch):
+    monkeypatch.setattr(canopen.sdo.client.SdoClient, "RESPONSE_TIMEOUT", SDO_TIMEOUT_S)
     made: list[Rig] = []
 
     def make(*args, **kw) -> Rig:
@@ -419,11 +429,7 @@ def test_bring_up_six_drives(rigs):
     del host["rated_torque_mNm"]  # read from the drives
     rig = rigs(host, params(rated_torque_mNm=[1200, 1300, 1400, 1500, 1600, 1700]))
     assert rig.states() == [SWITCH_ON_DISABLED] * N
-    t0 = time.perf_counter()
     states = rig.driver.bring_up(rig.transport)
-    elapsed = time.perf_counter() - t0
-    print(f"bring-up of 6 drives on the virtual bus: {elapsed * 1e3:.1f} ms")
-    assert elapsed < 2.0
 
     assert rig.states() == [OPERATION_ENABLED] * N
     assert sorted(states) == list(range(N))
@@ -476,8 +482,10 @@ def test_bring_up_with_velocity_pdo(rigs):
 
 def test_rated_torque_mismatch_is_refused(rigs):
     rig = rigs(params(), params(rated_torque_mNm=1500))
-    with pytest.raises(DriverError, match=r"driver\.params\.rated_torque_mNm\[0\]: 1200 mNm, but node 3 "
-                                          r"reports 0x6076 = 1500 mNm"):
+    # The configuration lock, before any controlword: it names each joint, the object and both values.
+    with pytest.raises(MotorConfigMismatch, match=r"joint 1 \(node 3\): 0x6076 \(motor rated torque\) is 1500 "
+                                                  r"mNm on the drive, the profile's driver\.params\.rated_torque_mNm "
+                                                  r"is 1200"):
         rig.driver.bring_up(rig.transport)
     assert OPERATION_ENABLED not in rig.states()
 
@@ -567,7 +575,8 @@ def test_drive_that_faults_again_after_its_reset_refuses_bring_up(rigs):
     assert OPERATION_ENABLED not in rig.states()
 
 
-def test_silent_drive_refuses_bring_up(rigs):
+def test_silent_drive_refuses_bring_up(rigs, monkeypatch):
+    monkeypatch.setattr(canopen.sdo.client.SdoClient, "RESPONSE_TIMEOUT", 0.3)  # canopen's own: nobody answers
     dev = params(node_ids=NODES[:5] + [42])
     rig = rigs(params(step_timeout_s=0.2), dev)
     with pytest.raises(DriverError, match=r"node 8 \(joint 6\): no SDO answer"):

@@ -273,7 +273,7 @@ def test_direction_and_offset_mapping():
         (damiao_params(master_id=0), "master_id", "0"),  # classic-only key
         (classic_params(master_id=3), "master_id", "3"),
         (classic_params(command_ids=[1, 2, 3, 4, 5, 0x100]), "command_ids", "256"),
-        (classic_params(reply_dlc=7), "reply_dlc", "7"),
+        (classic_params(reply_dlc=5), "reply_dlc", "5"),
         (classic_params(reply_timeout_s=0), "reply_timeout_s", "0"),
     ],
 )
@@ -453,7 +453,9 @@ def test_device_refresh_zero_and_foreign_frames():
     assert reply.arbitration_id == 0x14 and j == 3 and state.q == pytest.approx(1.25, abs=1e-3)
     assert not any(arm.on) and arm.torque_calls == []
     assert device.handle(frame(0x7FF, mit.refresh_request(0x09)), arm) == []
-    assert device.handle(frame(0x7FF, bytes.fromhex("0400331500000000")), arm) == []  # register read
+    # A register read (RID 21, PMAX) is answered on MST_ID with PMAX = 12.5 as float32 LE (0x41480000).
+    (reply,) = device.handle(frame(0x7FF, bytes.fromhex("0400331500000000")), arm)
+    assert (reply.arbitration_id, bytes(reply.data)) == (0x14, bytes.fromhex("0400331500004841"))
     assert device.handle(frame(0x09, "7FFF7FF0000008CC"), arm) == []
     assert device.handle(frame(0x11, "118A3D7FF80C1E20"), arm) == []  # a reply ID is not a command ID
     assert device.handle(frame(0x01, "7FFF7FF000"), arm) == []
@@ -505,13 +507,20 @@ class DeviceTransport:
         return states
 
 
+def configured(driver):
+    """A driver whose motors' configuration was read and checked already (the preflight's job): these
+    tests are about the enable phase; the configuration lock has tests of its own below."""
+    driver.motors = [{} for _ in range(driver.n)]
+    return driver
+
+
 def specials(frames, code):
     return [m.arbitration_id for m in frames if bytes(m.data) == mit.special_frame(code)]
 
 
 @pytest.mark.parametrize("params", [damiao_params(), classic_params()])
 def test_bring_up_enables_then_commands_zero_torque(params):
-    driver, transport = mit.MitDriver(params, N), DeviceTransport(params)
+    driver, transport = configured(mit.MitDriver(params, N)), DeviceTransport(params)
     states = driver.bring_up(transport)
     assert sorted(states) == list(range(N)) and all(s.fault is None for s in states.values())
     assert specials(transport.sent[:N], mit.ENABLE) == CMD_IDS
@@ -520,7 +529,7 @@ def test_bring_up_enables_then_commands_zero_torque(params):
 
 
 def test_bring_up_names_a_silent_joint_and_disables_everything():
-    driver, transport = mit.MitDriver(damiao_params(), N), DeviceTransport(damiao_params(), silent={2})
+    driver, transport = configured(mit.MitDriver(damiao_params(), N)), DeviceTransport(damiao_params(), silent={2})
     with pytest.raises(DriverError, match=r"joint 3 \(ID 0x003\) did not answer") as info:
         driver.bring_up(transport)
     assert "joint 1 " not in str(info.value) and "\n" not in str(info.value)
@@ -542,7 +551,7 @@ def test_bring_up_turns_transport_errors_into_driver_errors_after_disabling():
         def collect(self, driver, expected, timeout_s):
             raise DecodeError("reply on 0x011 has DLC 6, expected 8")
 
-    driver, transport = mit.MitDriver(damiao_params(), N), Failing(damiao_params())
+    driver, transport = configured(mit.MitDriver(damiao_params(), N)), Failing(damiao_params())
     with pytest.raises(DriverError, match=r"failed \(DecodeError: reply on 0x011 has DLC 6"):
         driver.bring_up(transport)
     assert specials(transport.sent[-N:], mit.DISABLE) == CMD_IDS and not any(transport.arm.on)
@@ -559,7 +568,7 @@ def test_a_damiao_motor_disabled_while_running_is_a_fault():
 
 
 def test_bring_up_with_a_dead_bus_says_disable_failed():
-    driver, transport = mit.MitDriver(damiao_params(), N), DeviceTransport(damiao_params())
+    driver, transport = configured(mit.MitDriver(damiao_params(), N)), DeviceTransport(damiao_params())
     transport.fail_send = True
     with pytest.raises(DriverError, match="DISABLE FAILED"):
         driver.bring_up(transport)

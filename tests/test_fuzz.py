@@ -27,7 +27,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel
 
-from hilctl.log import CYCLE_FIELDS, TRUTH_FIELDS, RunLog, read_log
+from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
+from hilctl.log import RunLog
+from hilctl.log_reader import read_log
 from hilctl.profile import Profile, Section
 
 N = 6
@@ -397,9 +399,11 @@ def _sent(log: Path, data: bytes) -> set[int]:
 
 # As tests/test_robustness.py runs the emulated arm: a rate a shared 2-core machine keeps, and a motor
 # watchdog that never fires, so that every disable frame in the log is hilctl's own.
-CAN_TEST_SETTINGS = ["rate_hz=100", "bus.reply_timeout_s=null", "safety.max_stale_cycles=10", "emulator.watchdog_s=10"]
+CAN_TEST_SETTINGS = ["rate_hz=100", "bus.reply_timeout_s=null", "safety.max_stale_cycles=10",
+                     "driver.params.watchdog_s=10"]
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize("min_bytes", [1, 100_000])
 def test_ctrl_c_at_random_moments_of_an_emulated_can_run(tmp_path, min_bytes):
     """Once the run's log is there (just before the bring-up, or a chunk of cycles later; the emulated arm may

@@ -21,8 +21,10 @@ from cli_calls import hilctl as program
 
 import hilctl.experiment
 import hilctl.log
+from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
 from hilctl.errors import HilctlError
-from hilctl.log import CYCLE_FIELDS, TRUTH_FIELDS, LogExists, RunLog, read_log
+from hilctl.log import LogExists, RunLog
+from hilctl.log_reader import read_log
 
 MODELS = Path(__file__).parents[1] / "hilctl" / "models"
 FAST = ("run", "-p", "sim", "--duration", "0.02")
@@ -119,7 +121,9 @@ def test_a_planted_symlink_in_the_log_folder_is_never_written_through(tmp_path, 
 
 
 def test_a_second_sweep_on_a_locked_folder_is_refused(tmp_path):
-    from hilctl.sweep import open_folder, plan, spec_from
+    from hilctl.sweep_folder import open_folder
+    from hilctl.sweep_plan import plan
+    from hilctl.sweep_spec import spec_from
 
     spec = spec_from(None, "sim", [], [], [], None, None, "2", None, 0.02)
     first = open_folder(plan(spec), tmp_path / "sweep", True)
@@ -130,6 +134,25 @@ def test_a_second_sweep_on_a_locked_folder_is_refused(tmp_path):
                   "sweep", cwd=tmp_path)
     check_contract(call)
     assert call.code == 0 and "2 points run" in call.out
+
+
+def test_a_sweep_folder_being_created_by_another_sweep_is_named_as_such(tmp_path):
+    """The moment between another sweep's lock and its manifest: its folder holds the lock and points/ only.
+    A sweep started then is told that another sweep runs there, not that the folder is foreign."""
+    from hilctl.sweep_folder import LOCK, POINTS, lock_folder
+
+    folder = tmp_path / "sweep"
+    (folder / POINTS).mkdir(parents=True)
+    held = lock_folder(folder)
+    call = invoke("sweep", "-p", "sim", "--seeds", "2", "--duration", "0.02", "--out", "sweep", cwd=tmp_path)
+    one_error_line(call, "sweep", "another sweep is running in this folder", f"process {os.getpid()}")
+    held.close()
+    assert sorted(p.name for p in folder.iterdir()) == sorted([LOCK, POINTS])  # nothing written while refused
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("not a sweep")
+    call = invoke("sweep", "-p", "sim", "--seeds", "2", "--duration", "0.02", "--out", "mine", cwd=tmp_path)
+    one_error_line(call, "sweep", "mine exists and is not a sweep folder")
+    assert not (tmp_path / "mine" / LOCK).exists()
 
 
 # --- 3.: every float finite and in range, before the bus is opened --------------------------------
@@ -217,6 +240,17 @@ def interpreter_start_s() -> float:
     started = time.perf_counter()
     subprocess.run([sys.executable, "-c", "pass"], check=True)
     return time.perf_counter() - started
+
+
+def test_importing_hilctl_from_another_program_leaves_its_ctrl_c_alone():
+    """Only the program itself (`hilctl`, `python -m hilctl`) takes Ctrl-C over while it starts; another
+    `python -m` program that imports hilctl (pytest, a user's tool) keeps Python's KeyboardInterrupt."""
+    code = ("import signal, sys; sys.argv[0] = sys.argv[1]; import hilctl.cli; "
+            "print(signal.getsignal(signal.SIGINT) is signal.default_int_handler)")
+    for argv0, kept in (("/x/site-packages/pytest/__main__.py", True), ("/x/bin/mytool", True),
+                        ("/x/site-packages/hilctl/__main__.py", False), ("/x/bin/hilctl", False)):
+        proc = subprocess.run([sys.executable, "-c", code, argv0], capture_output=True, text=True, timeout=60)
+        assert proc.stdout.strip() == str(kept), (argv0, proc.stdout, proc.stderr)
 
 
 def test_a_ctrl_c_in_the_first_tenths_of_a_second_exits_130_with_one_line(tmp_path):
@@ -520,9 +554,9 @@ def test_an_unknown_injected_motor_fault_is_refused(tmp_path):
 
 
 def test_a_fault_line_is_one_line_however_narrow_the_terminal(tmp_path, monkeypatch):
-    from hilctl import cli
+    from hilctl import cli_app
 
-    monkeypatch.setattr(cli.err_console, "_width", 30)
+    monkeypatch.setattr(cli_app.err_console, "_width", 30)
     call = invoke("run", "-p", "sim", "--duration", "0.5", "--set", "safety.max_tracking_error=1e-9", cwd=tmp_path)
     check_contract(call)
     assert call.code == 1 and len(call.err_lines) == 1 and "tracking error" in call.err_lines[0]

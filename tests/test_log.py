@@ -14,8 +14,11 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 import hilctl.log
+from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
 from hilctl.errors import LogError
-from hilctl.log import CYCLE_FIELDS, TRUTH_FIELDS, RunLog, metadata_crc, read_log
+from hilctl.log import RunLog
+from hilctl.log_format import metadata_crc
+from hilctl.log_reader import read_log
 from hilctl.safeio import create_exclusive
 
 
@@ -86,7 +89,7 @@ def test_round_trip_through_mcap_reader(tmp_path, truth):
     assert schema.name == "hilctl.Cycle" and schema.encoding == "protobuf"
     Cycle = protobuf_class(schema)
     descriptor = Cycle.DESCRIPTOR
-    assert [f.name for f in descriptor.fields] == ["k", "t", *CYCLE_FIELDS, *TRUTH_FIELDS]
+    assert [f.name for f in descriptor.fields] == ["k", "t", *CYCLE_FIELDS, *TRUTH_FIELDS, "d_residual"]
     assert all(descriptor.fields_by_name[f].is_repeated for f in fields)
     event_doc = json.loads(events[0][0].data)
     assert events[0][0].name == "hilctl.Event" and set(event_doc["required"]) == {"t", "kind", "reason", "detail"}
@@ -312,6 +315,7 @@ def test_the_fixed_layout_is_the_protobuf_encoding(truth):
     Cycle = message_class(file_descriptor_set())
     reference = Cycle(k=12345, t=12.345, **{name: values[i] for i, name in enumerate(fields)})
     assert layout.encode(12345, 12.345, values) == reference.SerializeToString()
+    assert layout.encode_one(12345, 12.345, values) == reference.SerializeToString()  # the live view's few at a time
     k, t, decoded = layout.decode([layout.encode(7, 0.007, values), reference.SerializeToString()])
     assert k.tolist() == [7, 12345] and t.tolist() == [0.007, 12.345]
     np.testing.assert_array_equal(decoded, np.stack([values, values]))

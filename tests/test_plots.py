@@ -11,7 +11,7 @@ from matplotlib.image import imread
 
 from hilctl import plots
 from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
-from hilctl.log import LogData, read_log
+from hilctl.log_reader import LogData, read_log
 from hilctl.plots import compare_figures, decimate, report_figures
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

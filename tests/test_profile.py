@@ -440,3 +440,20 @@ def test_experiment_builds_from_the_shipped_profiles():
             exp = Experiment(lp, controller)
             assert exp.n_cycles == 10
             assert exp.observer_kind == PRESETS[controller].observer
+
+
+def test_every_observer_a_profile_may_name_is_built_and_no_other():
+    """The registry and the profile's schema name the same observers ("auto" is the controller preset's);
+    each is built as the observer it names, and an unknown kind is an error, not a KF-ESO."""
+    import typing
+
+    from hilctl.builders import OBSERVERS, load_robot, make_observer
+
+    kinds = typing.get_args(Profile.model_fields["observer"].annotation.model_fields["kind"].annotation)
+    assert set(kinds) == {"auto", *OBSERVERS}
+    lp = load_profile("sim")
+    robot = load_robot(lp)
+    built = {kind: make_observer(kind, lp.profile, robot, 1e-3) for kind in OBSERVERS}
+    assert {kind: o.name for kind, o in built.items()} == {kind: kind for kind in OBSERVERS}
+    with pytest.raises(ProfileError, match="observer 'nope': unknown; expected one of none, eso, ekf-eso, kf-eso"):
+        make_observer("nope", lp.profile, robot, 1e-3)

@@ -13,8 +13,9 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
 from hilctl.experiment import Experiment
-from hilctl.log import CYCLE_FIELDS, TRUTH_FIELDS, LogData, read_log
+from hilctl.log_reader import LogData, read_log
 from hilctl.profile import load_profile
 from hilctl.report import (
     METRICS,

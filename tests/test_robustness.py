@@ -24,7 +24,7 @@ import pytest
 
 from hilctl.errors import RunLogFailed
 from hilctl.experiment import Experiment
-from hilctl.log import read_log
+from hilctl.log_reader import read_log
 from hilctl.profile import load_profile
 from hilctl.safety import Shaper, Supervisor
 
@@ -86,7 +86,7 @@ def one_error_line(proc: subprocess.CompletedProcess) -> str:
 # otherwise where a joint's replies stop: the MIT stop sequence waits the driver's 0.25 s reply timeout for
 # the zero-torque replies before it sends the disable frames.)
 def emulated(tmp_path: Path, profile: str, *overrides: str, duration: float = 1.5) -> Experiment:
-    lp = load_profile(profile, [f"log.dir={tmp_path}", f"duration_s={duration}", "emulator.watchdog_s=10",
+    lp = load_profile(profile, [f"log.dir={tmp_path}", f"duration_s={duration}", "driver.params.watchdog_s=10",
                                 *overrides])
     return Experiment(lp, "e-e-nftsmc", emulate="lockstep")
 
@@ -146,7 +146,7 @@ BAD_INPUT = {
     "rate-zero": (["--set", "rate_hz=0"], ["--set rate_hz=0", "greater than 0"]),
     "rate-negative": (["--set", "rate_hz=-400"], ["--set rate_hz=-400", "greater than 0"]),
     "unknown-observer": (["--set", "observer.kind=nope"], ["--set observer.kind=nope", "'ekf-eso'"]),
-    "rate-over-bus-capacity": ([*CAN, "--set", "rate_hz=1000"], ["--set rate_hz=1000", "at most 494 Hz"]),
+    "rate-over-bus-capacity": ([*CAN, "--set", "rate_hz=1000"], ["--set rate_hz=1000", "at most 493 Hz"]),
     "unknown-driver": ([*CAN, "--set", "driver.name=nope"], ["--set driver.name=nope", "unknown driver 'nope'",
                                                             "cia402, mit"]),
     "missing-urdf": (["--set", "robot.urdf=TMP/none.urdf"], ["robot URDF not found", "TMP/none.urdf"]),
@@ -196,14 +196,15 @@ def test_a_joint_silent_before_torque_is_refused_by_the_preflight(tmp_path):
 
 def test_a_failed_bring_up_is_a_fault_in_the_log_and_its_report(tmp_path):
     """Past the preflight (here skipped, as the library allows on the virtual bus), a joint that does not answer
-    the enable frames fails the bring-up: the log has no cycles, its fault event says why, so does the report."""
+    (its configuration registers, the first thing the bring-up reads) fails the bring-up: the log has no
+    cycles, its fault event says why, so does the report."""
     exp = emulated(tmp_path, "canbus", "emulator.faults.silent={3: 0.0}")
     result = exp.run()
     assert result.outcome.fault and "bring-up failed" in result.outcome.reason
     log = read_log(result.log_path)
     assert log.complete and len(log.k) == 0
     assert [e["kind"] for e in log.events][:2] == ["fault", "stop"]
-    assert "joint 3 (ID 0x003) did not answer" in log.events[0]["reason"]
+    assert "no answer to a register request (RID 10 CTRL_MODE) from joint 3 (ESC_ID 0x003)" in log.events[0]["reason"]
     assert not any(exp.session.arm.enabled(j) for j in range(N))
     proc = hilctl("report", str(result.log_path), "--json", "-", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
@@ -217,9 +218,11 @@ def test_a_start_outside_the_joint_limits_is_a_fault(tmp_path):
     assert "joint 1 position 7.0000 rad outside its limits" in proc.stderr
     (path,) = tmp_path.glob("*.mcap")
     log = read_log(path)
-    assert log.complete and len(log.k) == 0
     assert [e["kind"] for e in log.events] == ["start", "fault", "stop"]
     assert "joint 1 position 7.0000 rad outside its limits" in log.events[1]["reason"]
+    # The one cycle is logged, with the position that tripped the fault, and no torque was applied.
+    assert log.complete and list(log.k) == [0] and log.fields["q_meas"][0, 0] == pytest.approx(7.0, abs=1e-3)
+    assert np.all(log.fields["tau_applied"] == 0)
 
 
 # --- 2. faults during a run -------------------------------------------------------------------------------
@@ -296,7 +299,10 @@ def test_a_non_finite_controller_torque_is_caught_before_it_is_sent(tmp_path, mo
     result = exp.run()
     assert_stopped_safely(exp, result, r"non-finite controller torque on joint\(s\) \[2\]")
     log = read_log(result.log_path)
-    assert result.outcome.cycles == 50 and np.all(np.isfinite(log.fields["tau_applied"]))
+    # 50 cycles, then the 51st: logged with the NaN its controller asked for, and nothing applied.
+    assert result.outcome.cycles == 51 and np.all(np.isfinite(log.fields["tau_applied"]))
+    assert np.isnan(log.fields["tau_ctrl"][-1, 1]) and np.all(np.isfinite(log.fields["tau_ctrl"][:-1]))
+    assert np.all(log.fields["tau_applied"][-1] == 0)
 
 
 class _FillsUp:
@@ -387,6 +393,7 @@ def test_consecutive_missed_deadlines_stop_the_run_safely(tmp_path):
 # --- 3. interruptions -------------------------------------------------------------------------------------
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP], ids=["SIGTERM", "SIGHUP"])
 def test_sigterm_or_sighup_mid_can_run_disables_the_motors_and_closes_the_log(tmp_path, sig):
     """SIGTERM (a service manager, `kill`) and SIGHUP (a closed terminal, a dropped ssh session) end a CAN run
@@ -407,6 +414,7 @@ def test_sigterm_or_sighup_mid_can_run_disables_the_motors_and_closes_the_log(tm
     assert mit_disabled_ids(path) == {1, 2, 3, 4, 5, 6}
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize("profile", ["sim", "canbus"])
 def test_after_sigkill_report_recovers_the_log(tmp_path, profile):
     """SIGKILL cannot be caught: the log is left without its summary. `hilctl report` reads every complete
@@ -442,9 +450,15 @@ def test_a_ctrl_c_during_the_stop_sequence_waits_until_the_motors_are_disabled(t
         done.append(True)
 
     monkeypatch.setattr(exp.host, "shut_down", shut_down)
-    with pytest.raises(KeyboardInterrupt):
+    # Ctrl-C raises KeyboardInterrupt here whatever ran before in this process (conftest puts it back).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    interrupted = False
+    try:
         exp.run()
-    assert done == [True]
+    except KeyboardInterrupt:
+        interrupted = True
+    assert done == [True], "the stop sequence did not reach the motors' shut-down"
+    assert interrupted, "the Ctrl-C held during the stop sequence was not raised after it"
     assert not any(exp.session.arm.enabled(j) for j in range(N))
     (path,) = tmp_path.glob("*.mcap")
     log = read_log(path)

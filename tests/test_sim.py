@@ -5,7 +5,7 @@ import pinocchio as pin
 import pytest
 
 from hilctl.experiment import Experiment
-from hilctl.log import read_log
+from hilctl.log_reader import read_log
 from hilctl.profile import load_profile
 
 

@@ -24,18 +24,12 @@ import yaml
 
 from hilctl.errors import ProfileError
 from hilctl.experiment import Experiment
-from hilctl.log import read_log
+from hilctl.log_reader import read_log
 from hilctl.profile import load_profile
 from hilctl.report import METRICS, OBSERVER_METRICS, analyse
-from hilctl.sweep import (
-    MemoryLog,
-    SweepSpec,
-    parse_distribution,
-    parse_grid,
-    parse_seeds,
-    plan,
-    spec_from,
-)
+from hilctl.sweep import MemoryLog
+from hilctl.sweep_plan import plan
+from hilctl.sweep_spec import SweepSpec, parse_distribution, parse_grid, parse_seeds, spec_from
 
 HILCTL = Path(sys.executable).with_name("hilctl")
 SHORT = ["--duration", "0.1", "--set", "transient_s=0.05"]

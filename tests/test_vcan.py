@@ -50,7 +50,7 @@ import pytest
 
 from hilctl import driver as drivers
 from hilctl.canrun import can_interfaces_available, make_driver
-from hilctl.log import read_log
+from hilctl.log_reader import read_log
 from hilctl.plants.can import RECEIVE_BUFFER_BYTES, open_bus
 from hilctl.profile import load_profile
 
@@ -101,10 +101,11 @@ RATE_HZ = min(10.0, max(1.0, round(1.0 / (38 * GUEST_CYCLE_S), 1)))
 DT = 1.0 / RATE_HZ
 TRACKING = 10.0 / RATE_HZ
 MIN_TRACKING_HZ = 5.0  # below, tracking is not asserted (at 1.6 Hz the arm did not follow the 0.5 rad/s sine)
+WATCHDOG_S = 5 * DT  # the motors' own, which the run sets
 SLOW_LOOP = (f"rate_hz={RATE_HZ}", f"bus.reply_timeout_s={0.8 * DT:.4f}", f"controller.surface.p3={3 * DT:.4f}",
-             f"controller.reaching.k={0.2 / DT:.4f}", f"safety.max_tracking_error={0.5 * TRACKING:.3f}")
-SLOW_ARM = ("emulator.physics_rate_hz=100", f"emulator.watchdog_s={5 * DT:.4f}",
-            "plant.q0=[0, 1.5708, 0, -1.5708, 0, 0]")
+             f"controller.reaching.k={0.2 / DT:.4f}", f"safety.max_tracking_error={0.5 * TRACKING:.3f}",
+             f"driver.params.watchdog_s={WATCHDOG_S:.4f}")
+SLOW_ARM = ("emulator.physics_rate_hz=100", "plant.q0=[0, 1.5708, 0, -1.5708, 0, 0]")
 BLEND_S = 2.0  # the profiles' trajectory.blend_s: from the measured pose into the reference
 DISABLE = bytes.fromhex("fffffffffffffffd")
 CW_SHUTDOWN, NMT_PRE_OPERATIONAL = 0x06, 0x80
@@ -152,8 +153,8 @@ def _env() -> dict:
 class Emulator:
     """`hilctl emulate` in a process of its own, ready once it says it is serving."""
 
-    def __init__(self, profile: str):
-        sets = [a for o in SLOW_ARM for a in ("--set", o)]
+    def __init__(self, profile: str, *overrides: str):
+        sets = [a for o in (*SLOW_ARM, *overrides) for a in ("--set", o)]
         self.proc = subprocess.Popen([str(HILCTL), "emulate", "-p", profile, "--interface", "socketcan",
                                       "--channel", VCAN, *sets], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True, env=_env())
@@ -167,6 +168,17 @@ class Emulator:
                 _, err = self.proc.communicate()
                 raise AssertionError(f"hilctl emulate did not start (exit {self.proc.returncode}): {self.output}{err}")
             self.output += line
+
+    def wait_for(self, pattern: str, count: int, timeout: float = 180) -> list:
+        """Read its output (unbuffered: a line in a reader's buffer would never wake select) until `pattern`
+        has matched `count` times; the matches."""
+        deadline, fd = time.monotonic() + timeout, self.proc.stdout.fileno()
+        while len(re.findall(pattern, self.output)) < count:
+            ready, _, _ = select.select([fd], [], [], max(0.0, deadline - time.monotonic()))
+            chunk = os.read(fd, 65536).decode() if ready else ""
+            assert chunk, f"{len(re.findall(pattern, self.output))} of {count} {pattern!r} in:\n{self.output}"
+            self.output += chunk
+        return re.findall(pattern, self.output)
 
     def stop(self) -> tuple[int, int]:
         """Ctrl-C; returns the (handled frames, errors) it reports on the way out."""
@@ -226,7 +238,10 @@ def wait_for_frames(ids: set[int], count: int, run: subprocess.Popen, timeout: f
     try:
         seen, deadline = 0, time.monotonic() + timeout
         while seen < count:
-            assert time.monotonic() < deadline and run.poll() is None, f"{seen} of {count} frames, run ended"
+            if run.poll() is not None:  # say why: a run that ends early is the failure to look at
+                raise AssertionError(f"{seen} of {count} frames, run ended (exit {run.returncode}): "
+                                     f"{run.stderr.read().strip()[-2000:]}")
+            assert time.monotonic() < deadline, f"{seen} of {count} frames after {timeout} s"
             seen += bus.recv(timeout=0.5) is not None
     finally:
         bus.shutdown()
@@ -276,7 +291,7 @@ class Noise(threading.Thread):
         self.bus.shutdown()
 
 
-@pytest.mark.parametrize("profile", ["canbus", "canbus-cia402"])
+@pytest.mark.parametrize("profile", ["canbus", "canbus-cia402", "canbus-fd"])
 def test_emulate_and_run_in_two_processes_over_vcan0(tmp_path, profile):
     """8 s at RATE_HZ (10 Hz at most) between two processes, with foreign frames on the bus throughout: the
     run completes, every period is a logged cycle or a counted skip, the arm swings with the ±0.15 rad
@@ -284,7 +299,8 @@ def test_emulate_and_run_in_two_processes_over_vcan0(tmp_path, profile):
     on the wrists; measured in the VM over 6 runs 7–17 and 23–49 mrad: at 10 Hz the light wrists
     limit-cycle, 14–19 mrad even on the simulated plant without a bus; slower, see the module's note), the
     client received nothing but its arm's replies, and the emulator answered everything it received
-    without an error."""
+    without an error. canbus-fd: vcan0 is FD-capable (MTU 72), and every frame both ways is an FD frame
+    with the bit-rate switch; the classic profiles' frames stay classic on it."""
     duration = 8.0
     host = make_driver(load_profile(profile), 6)
     with Emulator(profile) as emulator:
@@ -314,12 +330,44 @@ def test_emulate_and_run_in_two_processes_over_vcan0(tmp_path, profile):
     logged = frames(path)
     rx = [f for f in logged if f["dir"] == "rx"]
     assert {f["id"] for f in rx} <= ids_of(host.reply_filters()) and not any(f["extended"] for f in rx)
+    fd = profile == "canbus-fd"
+    assert {(f["fd"], f["brs"]) for f in logged} == {(fd, fd)}
     counts = reply_counts(log)  # "foreign" counts CANopen's SDO answers and heartbeats: not asserted
     assert counts["malformed"] == 0
     assert counts["missing"] <= 0.05 * counts["expected"], counts
     tx = [f for f in logged if f["dir"] == "tx"]
     assert len(tx) >= len(log.k) * len(host.cycle(np.zeros(6)).frames)
     assert errors == 0 and handled >= len(tx)
+
+
+def test_vcan0_is_fd_capable():
+    """The suite's vcan0 carries FD frames (MTU 72): the FD case runs here, not only the classic one."""
+    assert int(Path(f"/sys/class/net/{VCAN}/mtu").read_text()) == 72
+
+
+# Motors answering in the other format, their bit-rate register already naming the bus's rate (a Damiao's
+# new register 35 takes effect only once stored and powered again), so the configuration lock passes.
+OTHER_FORMAT = {"canbus-fd": ["emulator.fd=false", "emulator.motor_config.can_br=9"],
+                "canbus": ["emulator.fd=true", "emulator.motor_config.can_br=4"]}
+
+
+# One direction here: a classic bus's socket seeing the FD frames of a motor set for FD is what only
+# SocketCAN shows (hilctl opens its sockets FD-enabled); both directions run across processes on any
+# machine over hilctl-unix (tests/test_canfd.py), and a VM test costs a minute.
+@pytest.mark.parametrize("profile, words", [
+    ("canbus", "answered in a CAN FD frame"),
+])
+def test_a_motor_in_the_other_frame_format_is_named_over_vcan0(tmp_path, profile, words):
+    """`hilctl emulate` with motors answering in the other format than the run's bus (their bit-rate
+    register already the bus's, not yet in effect): the run's preflight names the joint and the mismatch
+    in one line and exits 2, before any enable, without waiting out the replies."""
+    with Emulator(profile, *OTHER_FORMAT[profile]) as emulator:
+        run = start_run(profile, tmp_path, 1.0)
+        out, err = finish(run)
+        emulator.stop()
+    assert run.returncode == 2 and "Traceback" not in err, f"{out}\n{err}"
+    assert words in err and "joint 1" in err, err
+    assert not list(tmp_path.glob("*.mcap"))
 
 
 @pytest.mark.parametrize("profile", ["canbus", "canbus-cia402"])
@@ -351,6 +399,32 @@ def test_the_emulated_arm_killed_mid_run_is_a_safe_stop(tmp_path, profile):
         shutdown = {i for i, d in data if 0x201 <= i <= 0x206 and int.from_bytes(d[:2], "little") == CW_SHUTDOWN}
         pre_operational = {d[1] for i, d in data if i == 0 and d[0] == NMT_PRE_OPERATIONAL}
         assert shutdown == set(range(0x201, 0x207)) and pre_operational == set(range(1, 7))
+
+
+WATCHDOG_LINE = (r"joint (\d): disabled by its own watchdog ([\d.]+) ms after it last heard the host "
+                 r"\(timeout ([\d.]+) ms\)")
+
+
+@pytest.mark.parametrize("profile", ["canbus", "canbus-cia402"])
+def test_a_sigkilled_host_leaves_every_motor_to_its_own_watchdog(tmp_path, profile):
+    """SIGKILL the run (not the arm) once 20 cycles' worth of replies have passed: no stop sequence, no
+    disable frame. The emulator's output shows each joint disabled by its own watchdog, the one the run
+    set at bring-up (Damiao TIMEOUT; CiA 402 the consumer heartbeat time on the host's heartbeat, which
+    SocketCAN's broadcast manager sent from the kernel and dropped with the killed process's socket),
+    never before its timeout (WATCHDOG_S)."""
+    with Emulator(profile) as emulator:
+        run = start_run(profile, tmp_path, 60.0)
+        wait_for_log(tmp_path, run)
+        wait_for_frames(CYCLE_REPLIES[profile], 20 * 6, run)
+        run.send_signal(signal.SIGKILL)
+        finish(run)
+        trips = emulator.wait_for(WATCHDOG_LINE, 6)
+        emulator.stop()
+    assert sorted(int(j) for j, _, _ in trips) == [1, 2, 3, 4, 5, 6]
+    assert all(float(t) == pytest.approx(WATCHDOG_S * 1e3, abs=1.0) and float(s) >= float(t)
+               for _, s, t in trips), trips
+    print(f"{profile}: watchdog trips after SIGKILL (ms): {[float(s) for _, s, _ in trips]} (timeout "
+          f"{float(trips[0][2]):.1f} ms)")
 
 
 class ShapedQueue:

@@ -10,16 +10,18 @@ from __future__ import annotations
 
 import errno
 import logging
+import math
 import queue
 import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import can
 import numpy as np
 
-from hilctl.driver import DecodeError, Driver, JointState
+from hilctl.driver import DecodeError, Driver, JointState, fd_frame_bits
 from hilctl.errors import HilctlError
 from hilctl.lockstep import LockstepBus
 
@@ -39,6 +41,11 @@ class BusError(HilctlError):
     """The CAN interface cannot be opened or refuses to send."""
 
 
+class FrameFormatMismatch(BusError):
+    """A joint answers in classic frames on a CAN FD bus, or in FD frames on a classic one: its motor is
+    configured for the other. Named at once, rather than waited out as missing replies."""
+
+
 @dataclass
 class ReplyCounts:
     """Per-run counts of what went wrong with replies, by type."""
@@ -56,15 +63,26 @@ class ReplyCounts:
         return (self.expected - self.missing) / self.expected if self.expected else 1.0
 
 
-def open_bus(interface: str, channel: str, bitrate: int, filters: list[dict] | None = None,
-             **options) -> can.BusABC:
-    """A python-can bus; `options` are the interface's own (socketcand: host, port)."""
+def open_bus(interface: str, channel: str, bitrate: int, filters: list[dict] | None = None, fd: bool = False,
+             data_bitrate: int | None = None, **options) -> can.BusABC:
+    """A python-can bus; `options` are the interface's own (socketcand: host, port). fd: the bus carries
+    CAN FD frames (SocketCAN sockets take them in either way, so that a motor answering in the other
+    format is seen and named)."""
     kwargs = {"interface": interface, "channel": channel, "can_filters": filters, "ignore_config": True, **options}
     if interface == "socketcand":
+        if fd:
+            raise BusError(f"cannot open CAN bus socketcand:{channel} for CAN FD: python-can's socketcand client "
+                           "carries classic frames only (use socketcan, or --emulate)")
         kwargs["tcp_tune"] = True  # TCP_NODELAY: a frame is sent at once, not batched by Nagle
         logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)  # a warning per connect retry
-    if interface not in ("socketcan", "virtual"):  # socketcan's bitrate is set with `ip link`
+    if interface == "socketcan":
+        kwargs["fd"] = True
+        if fd:
+            _require_fd_mtu(channel)
+    elif interface not in ("virtual", UNIX_INTERFACE):  # socketcan's bit rates are set with `ip link`
         kwargs["bitrate"] = bitrate
+        if fd:
+            kwargs.update(fd=True, data_bitrate=data_bitrate or bitrate)
     try:
         if interface == "socketcand":
             from hilctl.socketcand import SocketcandClientBus
@@ -90,6 +108,26 @@ def open_bus(interface: str, channel: str, bitrate: int, filters: list[dict] | N
     return bus
 
 
+UNIX_INTERFACE = "hilctl-unix"  # hilctl's own python-can interface (hilctl.unixcan)
+CANFD_MTU = 72
+
+
+def interface_mtu(channel: str) -> int | None:
+    try:
+        return int(Path(f"/sys/class/net/{channel}/mtu").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _require_fd_mtu(channel: str) -> None:
+    """A SocketCAN interface in classic mode (MTU 16) refuses every FD frame: say so before the first."""
+    mtu = interface_mtu(channel)
+    if mtu is not None and mtu < CANFD_MTU:
+        raise BusError(f"cannot open CAN bus socketcan:{channel} for CAN FD (bus.fd: true): its MTU is {mtu}, "
+                       f"not {CANFD_MTU}; bring it up in FD mode (vcan: ip link set {channel} mtu {CANFD_MTU}; "
+                       f"can: ip link set {channel} type can bitrate … dbitrate … fd on)")
+
+
 def _enlarge_receive_buffer(sock: socket.socket) -> None:
     for option in (_SO_RCVBUFFORCE, socket.SO_RCVBUF):
         try:
@@ -108,8 +146,10 @@ class CanTransport:
     the bus, a reader thread (python-can's Notifier) that feeds both it and a queue; in lockstep, the
     emulated arm itself, inside send() and the waits (hilctl.lockstep)."""
 
-    def __init__(self, bus: can.BusABC, sink: FrameSink | None = None):
+    def __init__(self, bus: can.BusABC, sink: FrameSink | None = None, fd: bool = False, brs: bool = False):
         self.bus, self.sink = bus, sink
+        self.fd, self.brs = fd, fd and brs  # the frame format commands go out in, and replies must come in
+        self.mismatch: str | None = None  # the first reply in the other format, in words
         self.counts = ReplyCounts()
         self._rx: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
         self._network = None
@@ -162,6 +202,9 @@ class CanTransport:
             raise BusError(f"CAN receive failed: {exc}") from None
 
     def send(self, frames: list[can.Message]) -> None:
+        if self.fd:  # the drivers build classic frames: the same payloads go out as FD frames
+            for msg in frames:
+                msg.is_fd, msg.bitrate_switch = True, self.brs
         send_batch = getattr(self.bus, "send_batch", None)
         if send_batch is not None and len(frames) > 1:
             try:
@@ -196,7 +239,16 @@ class CanTransport:
             return None
         if decoded is None:
             self.counts.foreign += 1
+        elif msg.is_fd != self.fd and self.mismatch is None:
+            # Taken all the same (an FD controller reads classic frames): the stop sequence must still be
+            # answered. The first one is kept, for check_format() to name.
+            self.mismatch = _mismatch(decoded[0], msg, self.fd)
         return decoded
+
+    def check_format(self) -> None:
+        """Raises FrameFormatMismatch once any of the arm's replies came in the other frame format."""
+        if self.mismatch is not None:
+            raise FrameFormatMismatch(self.mismatch)
 
     def collect(self, driver: Driver, expected: int, timeout_s: float) -> dict[int, JointState]:
         """Replies until `expected` joints have answered or the deadline passes (whichever first)."""
@@ -227,6 +279,15 @@ class CanTransport:
             stale += self._take(msg, driver) is not None
         return stale
 
+    def send_periodic(self, msg: can.Message, period_s: float):
+        """A frame sent every period_s until the task's stop() or the bus's shutdown: in the kernel where
+        the interface can (SocketCAN's broadcast manager: it stops when this process does, however it
+        ends), else from a thread of python-can's."""
+        try:
+            return self.bus.send_periodic(msg, period_s)
+        except (OSError, can.CanError) as exc:
+            raise BusError(f"cannot send a periodic frame (0x{msg.arbitration_id:03X}): {exc}") from None
+
     def canopen_network(self):
         """A canopen Network on this bus, sharing this transport's reader thread (one Notifier per bus)."""
         if self._network is None:
@@ -246,6 +307,15 @@ class CanTransport:
         if self.notifier is not None:
             self.notifier.stop(timeout=1.0)
         self.bus.shutdown()
+
+
+def _mismatch(joint: int, msg: can.Message, bus_fd: bool) -> str:
+    if bus_fd:
+        got, bus, motor = "a classic CAN", "a CAN FD bus (bus.fd: true)", "not configured for CAN FD"
+    else:
+        got, bus, motor = "a CAN FD", "a classic bus (bus.fd: false)", "configured for CAN FD"
+    return (f"joint {joint + 1} answered in {got} frame (ID 0x{msg.arbitration_id:03X}) on {bus}: its motor is "
+            f"{motor}; set the motor's CAN bit rate (Damiao: register 35) to the bus's, or bus.fd to the motor's")
 
 
 class _SafeListener(can.Listener):
@@ -273,6 +343,7 @@ class CanPlant:
     """The physical (or emulated) arm behind a driver, for the loop: start, exchange, stop."""
 
     has_truth = False
+    torque_lag = 2  # measured_under is the command two cycles before: replies lag one command (hilctl.replay)
 
     def __init__(self, driver: Driver, transport: CanTransport, reply_timeout_s: float):
         self.driver, self.transport = driver, transport
@@ -286,6 +357,7 @@ class CanPlant:
         self._stopped = False
         self._sent = np.zeros(self.n)  # the command of the last exchange
         self.measured_under = np.zeros(self.n)  # what the state in the latest replies evolved under
+        self.bus_voltage: dict[int, tuple[float, float]] = {}  # joint → (lowest, highest) V reported
 
     def _absorb(self, states: dict[int, JointState]) -> None:
         self.fresh[:] = False
@@ -293,6 +365,9 @@ class CanPlant:
         for joint, state in states.items():
             if state.fault:
                 self.faults[joint] = state.fault
+            if state.bus_voltage is not None:
+                lo, hi = self.bus_voltage.get(joint, (state.bus_voltage, state.bus_voltage))
+                self.bus_voltage[joint] = (min(lo, state.bus_voltage), max(hi, state.bus_voltage))
             if not np.isfinite(state.q):  # e.g. an EMCY: a fault without a position, not a reading
                 continue
             self.q[joint] = state.q
@@ -304,6 +379,7 @@ class CanPlant:
         """Enable torque (zero command) and return the measured pose; the loop starts from it."""
         self.started = True  # from the first enable frame on, stop() must disable
         states = self.driver.bring_up(self.transport)
+        self.transport.check_format()  # the loop's stop() then disables, every reply taken
         self._absorb(states)
         self.transport.discard_stale(self.driver)
         self.transport.t0 = self.transport.clock()  # /can/frames on the same time base as the cycles
@@ -319,6 +395,7 @@ class CanPlant:
         states = self.transport.collect(self.driver, cycle.expected, self.reply_timeout_s)
         self.transport.counts.expected += cycle.expected
         self.transport.counts.missing += cycle.expected - len(states)
+        self.transport.check_format()
         self._absorb(states)
         return self.q.copy()
 
@@ -337,17 +414,25 @@ class CanPlant:
 
 # --- bus capacity ----------------------------------------------------------------------------------
 
-def max_rate_hz(bits_per_cycle: int, bitrate: int, max_load: float) -> float:
-    return max_load * bitrate / bits_per_cycle
+def fd_frame_time_s(n_bytes: int, bitrate: int, data_bitrate: int, brs: bool = True, worst_case: bool = True) -> float:
+    """Seconds one CAN FD frame of `n_bytes` occupies the bus: the arbitration phase at the nominal
+    `bitrate`, the data phase at `data_bitrate` (at the nominal rate too without bit-rate switching)."""
+    nominal, data = fd_frame_bits(n_bytes, worst_case)
+    return nominal / bitrate + data / (data_bitrate if brs else bitrate)
 
 
-def check_bus_load(bits_per_cycle: int, bitrate: int, rate_hz: float, max_load: float, where: str) -> float:
-    """The bus load of a profile (0..1); refuses a rate the bus cannot carry, saying what would fit."""
-    load = bits_per_cycle * rate_hz / bitrate
+def max_rate_hz(cycle_s: float, max_load: float) -> int:
+    """The highest whole rate (Hz) whose load stays within max_load."""
+    return math.floor(max_load / cycle_s + 1e-9)
+
+
+def check_bus_load(cycle_s: float, rate_hz: float, max_load: float, where: str, bus: str, cost: str,
+                   remedy: str) -> float:
+    """The bus load of a profile (0..1): `cycle_s` seconds of frames a cycle at `rate_hz`; refuses a rate
+    the bus cannot carry, saying what would fit. bus, cost, remedy: words for the refusal."""
+    load = cycle_s * rate_hz
     if load > max_load:
-        fit = max_rate_hz(bits_per_cycle, bitrate, max_load)
         raise HilctlError(
-            f"{where}: {rate_hz:g} Hz needs {load:.0%} of a {bitrate / 1e6:g} Mbit/s bus ({bits_per_cycle} bits a "
-            f"cycle, worst-case stuffing) over the {max_load:.0%} allowed; at most {fit:.0f} Hz fits — lower "
-            f"rate_hz, raise the bitrate, or split the joints over two buses / use CAN FD")
+            f"{where}: {rate_hz:g} Hz needs {load:.0%} of {bus} ({cost}, worst-case stuffing) over the "
+            f"{max_load:.0%} allowed; at most {max_rate_hz(cycle_s, max_load)} Hz fits — lower rate_hz, {remedy}")
     return load

@@ -16,6 +16,7 @@ class SimPlant:
     (`rk4_stage`, `rk4_finish`); `accel` is the same dynamics in plain NumPy, for tests and reference."""
 
     has_truth = True
+    torque_lag = 1  # measured_under is the command one cycle before (the one just held): see hilctl.replay
     NOISE_BLOCK = 1024  # measurement noise is drawn this many samples at a time: the same stream, fewer calls
 
     def __init__(
@@ -130,7 +131,7 @@ def rk4_stage(stage, previous, t, work, terms, constants):
     acceleration; `previous` is stage − 1's, kept in its stage row. τ_total = τ + d(t_s) − friction(q̇_s).
 
     work rows: q, q̇, τ, k1…k4, inputs q, q̇, τ_total; terms rows: viscous, Coulomb, then the
-    disturbance's A, ω, B, C; constants: h, Coulomb smoothing velocity, the disturbance's λ and scale.
+    disturbance's A, ω, B, C, φ; constants: h, Coulomb smoothing velocity, the disturbance's λ and scale.
     """
     h, coulomb_velocity, decay, scale = constants
     if stage > 0:
@@ -146,7 +147,8 @@ def rk4_stage(stage, previous, t, work, terms, constants):
         else:  # the stage's position moves with the previous stage's velocity
             v_prev = v + 0.5 * h * work[stage + 1, j]
             qs, vs = q + c * v_prev, v + c * work[stage + 2, j]
-        d = scale * (terms[2, j] * np.sin(terms[3, j] * ts) + terms[4, j] * np.exp(-decay * ts) + terms[5, j])
+        d = scale * (terms[2, j] * np.sin(terms[3, j] * ts + terms[6, j]) + terms[4, j] * np.exp(-decay * ts)
+                     + terms[5, j])
         f = terms[0, j] * vs + terms[1, j] * np.tanh(vs / coulomb_velocity)
         work[7, j], work[8, j], work[9, j] = qs, vs, work[2, j] + d - f
 

@@ -8,8 +8,9 @@ venv=$1 results=$2
 shift 2
 modprobe vcan
 ip link add dev vcan0 type vcan
+ip link set vcan0 mtu 72  # CAN FD frames too (canbus-fd); classic frames pass as before
 ip link set up vcan0
-echo "vcan-vm guest: $(uname -r), $(nproc) CPUs, vcan0 up"
+echo "vcan-vm guest: $(uname -r), $(nproc) CPUs, vcan0 up (MTU $(cat /sys/class/net/vcan0/mtu))"
 # The repository is read-only here: no bytecode, no pytest cache. A missing vcan0 must fail, not skip.
 export PYTHONDONTWRITEBYTECODE=1 HILCTL_REQUIRE_VCAN=1
 # The kernels the host compiled for a generic CPU (run-vcan-tests), so no process here compiles them.

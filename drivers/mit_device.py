@@ -1,0 +1,166 @@
+"""The emulated MIT-mode motors, for `hilctl emulate` and the tests: the device side of drivers/mit.py."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import can
+from hilctl_drivers import damiao
+from hilctl_drivers.mit import (
+    _AK_FAULT_CODES,
+    _AK_GENERIC_FAULT,
+    _DAMIAO_FAULT_CODES,
+    _DAMIAO_GENERIC_FAULT,
+    CLEAR_ERROR,
+    DAMIAO_REFRESH,
+    DAMIAO_REGISTER_ID,
+    DISABLE,
+    ENABLE,
+    SET_ZERO,
+    SPECIAL_PREFIX,
+    Ranges,
+    _frame,
+    pack_reply,
+    parse_params,
+    unpack_command,
+)
+
+from hilctl.driver import Device, EmulatedArm
+
+# FF…FB on classic firmware is not special: it is an ordinary command with kp, kd and p at full scale.
+_SPECIALS = {"damiao": (ENABLE, DISABLE, SET_ZERO, CLEAR_ERROR), "classic": (ENABLE, DISABLE, SET_ZERO)}
+
+
+def _fault_code(name: str, variant: str) -> int:
+    key = "".join(ch for ch in name.lower() if ch.isalnum())
+    if variant == "damiao":
+        return _DAMIAO_FAULT_CODES.get(key, _DAMIAO_GENERIC_FAULT)
+    return _AK_FAULT_CODES.get(key, _AK_GENERIC_FAULT)
+
+
+class MitDevice(Device):
+    """The motors, for `hilctl emulate`. Each handled frame gets one reply with the state from before the
+    frame is applied (as the firmware packs it in the RX interrupt) and the mode after it (an enable is
+    answered "enabled"). If the arm has `clear_fault(joint)`, Damiao FB calls it."""
+
+    name = "mit"
+    temperatures_c = 25.0  # the emulated arm has no thermal model
+
+    def __init__(self, params: dict[str, Any], n_joints: int):
+        super().__init__(params, n_joints)
+        self.config = c = parse_params(params, n_joints)
+        self._joint_by_command_id = {cid: j for j, cid in enumerate(c.command_ids)}
+        self.set_factory({}, 1_000_000)
+
+    def set_factory(self, motor_config: Mapping[str, Any], bus_bitrate: int) -> None:
+        """damiao: the registers (drivers/damiao.py RegisterBank), TIMEOUT 0 (no watchdog) unless
+        motor_config says otherwise; the ranges the motors encode with are their PMAX/VMAX/TMAX."""
+        c = self.config
+        if c.variant != "damiao":
+            super().set_factory(motor_config, bus_bitrate)
+            self.bank = None
+            return
+        self.bank = damiao.RegisterBank(c.command_ids, c.reply_ids, c.ranges, bus_bitrate, motor_config)
+        self._factory_watchdog_set = False
+
+    def _ranges(self, j: int) -> Ranges:
+        if self.bank is None:
+            return self.config.ranges[j]
+        b, r = self.bank, self.config.ranges[j]
+        return Ranges(float(b.value(j, damiao.PMAX)), float(b.value(j, damiao.VMAX)), float(b.value(j, damiao.TMAX)),
+                      r.kp_max, r.kd_max)
+
+    def _register_access(self, j: int, data: bytes, arm: EmulatedArm) -> list[can.Message]:
+        """A read, write or store on 0x7FF, answered on MST_ID like the firmware; TIMEOUT sets the watchdog."""
+        command, rid, regs = data[2], data[3], self.bank.regs[j]
+        if command == damiao.STORE:
+            self.bank.stores += 1
+            return []
+        if rid not in regs:
+            return []  # a register the emulation does not hold: no answer, as for an unknown RID
+        if command == damiao.WRITE:
+            regs[rid] = damiao.decode_value(rid, data[4:8])
+            if rid == damiao.TIMEOUT:
+                _set_watchdog(arm, j, regs[rid] * damiao.TIMEOUT_UNIT_S)
+        reply = data[:4] + damiao.encode_value(rid, regs[rid])
+        return [_frame(int(self.bank.value(j, damiao.MST_ID)), reply)]
+
+    def handle(self, msg: can.Message, arm: EmulatedArm) -> list[can.Message]:
+        c = self.config
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            return []
+        data = bytes(msg.data)
+        if self.bank is not None and not self._factory_watchdog_set:
+            self._factory_watchdog_set = True  # what the motors left the factory with
+            for j in range(self.n):
+                _set_watchdog(arm, j, self.bank.value(j, damiao.TIMEOUT) * damiao.TIMEOUT_UNIT_S)
+        if c.variant == "damiao" and msg.arbitration_id == DAMIAO_REGISTER_ID:
+            j = self._joint_by_command_id.get(data[0] | data[1] << 8) if len(data) == 8 else None
+            if j is None:
+                return []
+            _feed(arm, j)
+            if data[2] in (damiao.READ, damiao.WRITE, damiao.STORE):
+                return self._register_access(j, data, arm)
+            return [self._reply(j, arm, *arm.state(j))] if data[2] == DAMIAO_REFRESH else []
+        j = self._joint_by_command_id.get(msg.arbitration_id)
+        if j is None or len(data) != 8:
+            return []
+        _feed(arm, j)
+        if self.bank is not None and self.bank.value(j, damiao.CTRL_MODE) != damiao.MODE_MIT:
+            return []  # in another control mode an MIT frame is no command
+
+        q, v, tau = arm.state(j)  # before this frame is applied
+        special = data[7] if data[:7] == SPECIAL_PREFIX and data[7] in _SPECIALS[c.variant] else None
+        if special == CLEAR_ERROR and hasattr(arm, "clear_fault"):
+            arm.clear_fault(j)
+        faulted = arm.fault(j) is not None
+        if faulted or special == DISABLE:
+            arm.set_torque(j, 0.0)  # a faulted motor drops out, like the hardware
+            arm.set_enabled(j, False)
+        elif special == ENABLE:
+            arm.set_enabled(j, True)
+        reply = self._reply(j, arm, q, v, tau)
+
+        if special == SET_ZERO:
+            arm.zero_position(j)
+        elif special is None and not faulted and arm.enabled(j):
+            p_des, v_des, kp, kd, t_ff = unpack_command(data, self._ranges(j))
+            d, t_max = c.direction[j], self._ranges(j).t_max
+            q_m, v_m = d * (q - c.offset[j]), d * v
+            tau_m = min(max(kp * (p_des - q_m) + kd * (v_des - v_m) + t_ff, -t_max), t_max)
+            arm.set_torque(j, d * tau_m)
+        return [reply]
+
+    def request_filters(self) -> list[dict]:
+        ids = list(self.config.command_ids)
+        if self.config.variant == "damiao":
+            ids.append(DAMIAO_REGISTER_ID)  # refresh requests (the preflight's probe)
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
+
+    def _reply(self, j: int, arm: EmulatedArm, q: float, v: float, tau: float) -> can.Message:
+        c = self.config
+        d, cid = c.direction[j], c.command_ids[j]
+        fault = arm.fault(j)
+        if c.variant == "damiao":
+            code = _fault_code(fault, "damiao") if fault else (0x1 if arm.enabled(j) else 0x0)
+            temps = (self.temperatures_c, self.temperatures_c)
+            reply_id = int(self.bank.value(j, damiao.MST_ID))
+        else:
+            code = _fault_code(fault, "classic") if fault else 0
+            temps, reply_id = (self.temperatures_c,), c.reply_ids[0]
+        data = pack_reply(cid, d * (q - c.offset[j]), d * v, d * tau, self._ranges(j), c.variant,
+                          code=code, temperatures=temps, dlc=c.reply_dlc)
+        return _frame(reply_id, data)
+
+
+def _feed(arm: EmulatedArm, j: int) -> None:
+    feed = getattr(arm, "feed_watchdog", None)  # an arm without watchdogs (a test's) has nothing to feed
+    if feed is not None:
+        feed(j)
+
+
+def _set_watchdog(arm: EmulatedArm, j: int, seconds: float) -> None:
+    set_ = getattr(arm, "set_watchdog", None)
+    if set_ is not None:
+        set_(j, seconds)

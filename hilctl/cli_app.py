@@ -1,0 +1,149 @@
+"""What every hilctl command shares: the Typer app the commands register on, the consoles, Ctrl-C and
+signal handling, the progress bar and JSON output."""
+
+from __future__ import annotations
+
+import functools
+import signal
+import sys
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from hilctl.errors import HilctlError
+from hilctl.text import plain, shown
+
+app = typer.Typer(
+    help="Trajectory-tracking experiments (EKF-ESO + NFTSMC) on a six-axis arm, simulated or over CAN.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+# No emoji codes: text such as "loguniform:-1:1" must print as typed, not as a thumbs-down.
+console = Console(emoji=False)
+err_console = Console(stderr=True, emoji=False)
+interrupt_state = {"seen": None, "said": False}  # the last interrupting signal (even one a library swallowed); told?
+
+
+def interruptible(command):
+    """A Ctrl-C anywhere in a command is one line and exit 130. Click would print an empty line and
+    "Aborted!" with exit 1; and a KeyboardInterrupt raised inside a finaliser (while the compiled kernels
+    load) is swallowed by Python, so the signal is also noted and acted on at the command's checkpoints."""
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        try:
+            result = command(*args, **kwargs)
+            checkpoint()
+            return result
+        except KeyboardInterrupt:
+            say_interrupted()
+            raise typer.Exit(130) from None
+    return wrapper
+
+
+def checkpoint() -> None:
+    """Raise the interrupt that a library swallowed: nothing goes on after Ctrl-C."""
+    if interrupt_state["seen"] is not None:
+        raise KeyboardInterrupt(interrupt_state["seen"])
+
+
+def say_interrupted() -> None:
+    if not interrupt_state["said"]:
+        interrupt_state["said"] = True
+        err_console.print("hilctl: interrupted", markup=False, highlight=False)
+
+
+def stop_on(*signals: signal.Signals) -> None:
+    """These signals end a run like Ctrl-C: the loop stops, the log is closed with the reason. SIGHUP too:
+    a closed terminal or a dropped ssh session must not kill hilctl with the motors enabled."""
+    for signum in signals:
+        signal.signal(signum, terminate)
+
+
+def terminate(signum, frame) -> None:
+    interrupt_state["seen"] = signal.Signals(signum).name
+    raise KeyboardInterrupt(interrupt_state["seen"])
+
+
+def progress_bar():
+    from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
+
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TaskProgressColumn(),
+        TextColumn("t = {task.fields[sim]:.2f} s"),
+        TimeElapsedColumn(),
+        console=console,
+    )
+
+
+def finite_json(value):
+    """JSON has no NaN or Infinity (Python's json writes them, and strict readers refuse the file):
+    a number that is not finite is null, wherever it sits."""
+    if isinstance(value, float):
+        return value if value == value and value not in (float("inf"), float("-inf")) else None
+    if isinstance(value, dict):
+        return {k: finite_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_json(v) for v in value]
+    return value
+
+
+def write_json(target: str, data: dict) -> None:
+    import json
+
+    text = json.dumps(finite_json(data), indent=2, ensure_ascii=False, allow_nan=False, default=str)
+    if target == "-":
+        sys.stdout.write(text + "\n")
+        return
+    try:
+        Path(target).parent.mkdir(parents=True, exist_ok=True)
+        Path(target).write_text(text + "\n", encoding="utf-8")
+    except OSError as exc:
+        raise HilctlError(f"cannot write {plain(target)}: {exc.strerror}") from None
+    console.print(f"metrics: [bold]{shown(target)}[/bold]", soft_wrap=True)
+
+
+def show_comparison(datas, reports, baseline: str | None, json_out: str | None, plot: Path | None) -> None:
+    from hilctl.render import comparison_view
+    from hilctl.report import compare as compare_runs
+    from hilctl.report import unique_labels
+
+    labels = unique_labels(reports)
+    index = 0
+    if baseline is not None:
+        matches = [i for i, r in enumerate(reports)
+                   if baseline in (labels[i], r.label) or Path(baseline).resolve() == Path(r.path).resolve()]
+        if len(matches) != 1:
+            raise HilctlError(f"--baseline {plain(baseline)}: matches {len(matches)} of the runs; give one of "
+                              f"{plain(', '.join(labels))} or its log path")
+        index = matches[0]
+    comp = compare_runs(reports, index)
+    if json_out != "-":
+        console.print(comparison_view(comp))
+    if json_out is not None:
+        write_json(json_out, comp.to_json())
+    if plot is not None:
+        from hilctl.plots import compare_figures
+
+        runs = list(zip(comp.labels, datas, strict=True))
+        write_figures(lambda: compare_figures(runs, plot, reports[0].error_reference, reports[0].transient_s), plot,
+                      json_out)
+
+
+def write_figures(write, plot: Path, json_out: str | None) -> None:
+    """Write figures into `plot`; a folder that cannot be made or written is one line. With the JSON on
+    standard output, the line naming the figures goes to stderr, so the JSON stays valid."""
+    if plot.exists() and not plot.is_dir():
+        raise HilctlError(f"--plot {plain(plot)}: is a file, not a folder")
+    try:
+        paths = write()
+    except OSError as exc:
+        why = exc.strerror or str(exc)
+        raise HilctlError(f"--plot {plain(plot)}: cannot write figures there: {why}") from None
+    if paths:
+        where = err_console if json_out == "-" else console
+        where.print(f"figures in [bold]{shown(paths[0].parent)}[/bold]: {shown(', '.join(p.name for p in paths))}",
+                    soft_wrap=True)
