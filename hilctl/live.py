@@ -43,6 +43,10 @@ FEW = 8
 # A viewer that stopped reading (its socket full) holds the SDK's stop until the connection times out, ≈ 40 s
 # later: hilctl waits this long for it, then exits regardless (the log is closed by then).
 STOP_WAIT_S = 2.0
+# The SDK's stop drops what is still in a viewer's queue (its poller sends Close at once), and nothing in the
+# protocol acknowledges a message: with a viewer subscribed, the last messages (the stop event) get this long
+# to go out first. Sending them takes microseconds; the margin is for a machine that deschedules us.
+LINGER_S = 0.5
 BACKLOG = 2048  # messages queued per viewer before the SDK drops that viewer's oldest
 
 
@@ -205,6 +209,8 @@ class LiveServer:
             return
         self._stop.set()
         self._thread.join()
+        if any(channel.has_sinks() for channel in self._channels.values()):
+            time.sleep(LINGER_S)
         stopping = threading.Thread(target=self._server.stop, name="hilctl-live-stop", daemon=True)
         stopping.start()
         stopping.join(STOP_WAIT_S)

@@ -11,21 +11,27 @@ slower than on the host, and the host itself may be slow or busy, so every run u
 sustains, derived from its speed when the module loads (GUEST_CYCLE_S, the time one reference cycle of
 Python work takes here): the period is 38 such cycles, at most 10 Hz, at least 1 Hz (the VM on the
 development machine: 2.6 ms, so 10 Hz, where 10 Hz held with a wide margin; 19× the host's 0.14 ms); the
-replies are awaited for 80 % of the period, the motors' CAN timeout is 5 periods, and the sliding surface
-and reaching gain follow the period (p3 = 3·dt, k = 0.2/dt: 0.3 s and 2 at 10 Hz; with the profiles'
-400 Hz gains, p3 = 0.1 s and k = 5, a 10 Hz CiA 402 run faults and an MIT run errs by up to 0.1 rad).
-At these rates the light wrists limit-cycle (their torque is a few steps of the motors' 12-bit code):
-peaks of 0.25 rad were measured at 9 Hz, so the tracking-error fault sits at 0.5 rad, not the profiles'
-0.2 rad; below 10 Hz the loop tracks worse still, faster than the rate falls (measured RMS after the
-blend: 0.05 rad on the shoulder at 6.3 Hz, 0.11 rad on a CiA 402 shoulder at 6.8 Hz), so below 10 Hz
-the runs are held to moving with the reference within 0.15 rad RMS (the reference's amplitude), below
-MIN_TRACKING_HZ (5 Hz) tracking is not asserted at all (the tests are there for the frames, filters,
-kills and queues; tracking is lockstep's, on the host), and TRACKING = 10 Hz / RATE_HZ widens the
-tracking-error fault. The emulated arm integrates at 100 Hz (it
-could not keep 1 kHz there) and starts hanging down, in its stable equilibrium: a cold first cycle in the
-VM comes a few hundred ms late, and an arm held out against gravity would sag past the supervision's
-0.2 rad before the loop caught it. Tracking at the profile's own rate is asserted on the host
-(tests/test_can.py).
+replies are awaited for 80 % of the period and the motors' CAN timeout is 5 periods.
+
+The controller's gains follow the period so that each, times the period, is what it is at 10 Hz, where the
+profiles' own ε = 0.5, Φ = 0.05 and ω0 = 40 are kept: the surface's p3 = 3·dt, the reaching law's k = 0.2/dt
+and ε = 0.05/dt, the observer's ω0 = 4/dt. Near s = 0 the law is then a PD whose derivative gain times dt
+is 1.5 at every rate, so a slower guest changes how well the arm tracks, not whether the sampled loop is
+stable. (A schedule that scaled p3 and k only left the boundary layer's slope ε/Φ at 10/s: at 3.4 Hz, the
+rate of a CI machine's VM, that gain times dt is 3.5, and every run ended on a velocity limit with the
+shoulder swinging in a two-period oscillation; measured on the host at 3.4 and 4.5 Hz, and in CI.) At 10 Hz
+the light wrists limit-cycle (their torque is a few steps of the motors' 12-bit code): peaks of 0.25 rad
+were measured at 9 Hz, so the tracking-error fault sits at 0.5 rad, not the profiles' 0.2 rad, and
+TRACKING = 10 Hz / RATE_HZ widens it further below. Tracking is asserted at 10 Hz only: below it the loop
+tracks worse, faster than the rate falls (measured RMS after the blend, on the host with the arm in its own
+process: joints 1–3 at 0.02–0.04 rad at 8 Hz, up to 0.095 rad at 5 Hz, 0.07–0.14 rad at 3.4 Hz and
+below; the wrists 0.07–0.14 rad at every rate under 10 Hz, against 0.106 rad for an arm standing still).
+These tests are there for the frames, filters, kills and queues; tracking is lockstep's, on the host.
+
+The emulated arm integrates at 100 Hz (it could not keep 1 kHz there) and starts hanging down, in its
+stable equilibrium: a cold first cycle in the VM comes a few hundred ms late, and an arm held out against
+gravity would sag past the supervision's 0.2 rad before the loop caught it. Tracking at the profile's own
+rate is asserted on the host (tests/test_can.py).
 """
 
 from __future__ import annotations
@@ -100,10 +106,11 @@ GUEST_CYCLE_S = reference_cycle_s()
 RATE_HZ = min(10.0, max(1.0, round(1.0 / (38 * GUEST_CYCLE_S), 1)))
 DT = 1.0 / RATE_HZ
 TRACKING = 10.0 / RATE_HZ
-MIN_TRACKING_HZ = 5.0  # below, tracking is not asserted (at 1.6 Hz the arm did not follow the 0.5 rad/s sine)
+MIN_TRACKING_HZ = 10.0  # below, tracking is not asserted (see the module's note)
 WATCHDOG_S = 5 * DT  # the motors' own, which the run sets
 SLOW_LOOP = (f"rate_hz={RATE_HZ}", f"bus.reply_timeout_s={0.8 * DT:.4f}", f"controller.surface.p3={3 * DT:.4f}",
-             f"controller.reaching.k={0.2 / DT:.4f}", f"safety.max_tracking_error={0.5 * TRACKING:.3f}",
+             f"controller.reaching.k={0.2 / DT:.4f}", f"controller.reaching.epsilon={0.05 / DT:.4f}",
+             f"observer.kalman.omega0={4 / DT:.4f}", f"safety.max_tracking_error={0.5 * TRACKING:.3f}",
              f"driver.params.watchdog_s={WATCHDOG_S:.4f}")
 SLOW_ARM = ("emulator.physics_rate_hz=100", "plant.q0=[0, 1.5708, 0, -1.5708, 0, 0]")
 BLEND_S = 2.0  # the profiles' trajectory.blend_s: from the measured pose into the reference
@@ -322,9 +329,8 @@ def test_emulate_and_run_in_two_processes_over_vcan0(tmp_path, profile):
 
     e = log.fields["q_des"] - log.fields["q_meas"]
     rms_after = np.sqrt(np.mean(e[log.t >= BLEND_S] ** 2, axis=0))
-    if RATE_HZ >= MIN_TRACKING_HZ:  # slower, the loop cannot follow the reference: the CAN path only
-        bound = [0.04, 0.04, 0.04, 0.1, 0.1, 0.1] if RATE_HZ >= 10 else [0.15] * 6
-        assert np.all(rms_after < bound), rms_after
+    if RATE_HZ >= MIN_TRACKING_HZ:  # slower, the loop tracks worse: the CAN path only
+        assert np.all(rms_after < [0.04, 0.04, 0.04, 0.1, 0.1, 0.1]), rms_after
         assert np.all(np.ptp(log.fields["q_meas"], axis=0) > 0.2)  # it moved with the reference
 
     logged = frames(path)
