@@ -89,22 +89,33 @@ def make_observer(kind: str, p: Profile, robot: Robot, dt: float) -> obs.Observe
 
 
 def make_controller(name: str, lp: LoadedProfile, robot: Robot) -> ctl.Controller:
-    preset = ctl.PRESETS[name]
-    c = lp.profile.controller
-    if preset.reaching is None:
-        return ctl.ComputedTorquePD(
-            robot.nominal,
-            per_joint(lp, "controller.ctc.kp", robot.n),
-            per_joint(lp, "controller.ctc.kd", robot.n),
-            friction=robot.friction,
-        )
-    surface = ctl.Surface(**c.surface.model_dump())
-    r = c.reaching
-    if preset.reaching == "classic":
-        reaching = ctl.ClassicReaching(r.epsilon, r.k)
-    else:
-        reaching = ctl.ImprovedReaching(r.epsilon, r.k, r.gain_rate, r.eta, r.boundary)
+    from hilctl.registry import CONTROLLERS
+
+    strategy = CONTROLLERS.get(name)
+    if strategy is None:  # an error, never a fallback: a study must run the strategy it names
+        raise ProfileError(f"controller {name!r}: unknown; expected one of {', '.join(CONTROLLERS)}")
+    return strategy.builder()(name, lp, robot)
+
+
+# The builders hilctl.registry.CONTROLLERS names for hilctl's own strategies.
+def classic_nftsmc(name: str, lp: LoadedProfile, robot: Robot) -> ctl.Controller:
+    r = lp.profile.controller.reaching
+    return _nftsmc(name, lp, robot, ctl.ClassicReaching(r.epsilon, r.k))
+
+
+def improved_nftsmc(name: str, lp: LoadedProfile, robot: Robot) -> ctl.Controller:
+    r = lp.profile.controller.reaching
+    return _nftsmc(name, lp, robot, ctl.ImprovedReaching(r.epsilon, r.k, r.gain_rate, r.eta, r.boundary))
+
+
+def _nftsmc(name: str, lp: LoadedProfile, robot: Robot, reaching) -> ctl.Controller:
+    surface = ctl.Surface(**lp.profile.controller.surface.model_dump())
     return ctl.Nftsmc(robot.nominal, name, surface, reaching, friction=robot.friction)
+
+
+def computed_torque_pd(name: str, lp: LoadedProfile, robot: Robot) -> ctl.Controller:
+    return ctl.ComputedTorquePD(robot.nominal, per_joint(lp, "controller.ctc.kp", robot.n),
+                                per_joint(lp, "controller.ctc.kd", robot.n), friction=robot.friction)
 
 
 def make_plant(lp: LoadedProfile, robot: Robot, dt: float) -> SimPlant:

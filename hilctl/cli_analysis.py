@@ -8,18 +8,23 @@ from pathlib import Path
 import typer
 
 from hilctl.cli_app import (
+    BackendName,
+    ObserverName,
+    StrategyName,
     app,
     checkpoint,
     console,
     err_console,
     interrupt_state,
     interruptible,
+    name_of,
     show_comparison,
     terminate,
     write_figures,
     write_json,
 )
 from hilctl.errors import HilctlError
+from hilctl.registry import JOINT_AGGREGATES, SWEEP_BACKENDS, listed
 from hilctl.text import plain, shown
 
 
@@ -50,8 +55,11 @@ def report(
     metric: str | None = typer.Option(None, "--metric", help="Sweeps: the metric summarised (default "
                                                              "mean_abs_e_after, for a replay sweep "
                                                              "rms_d_error_after; the keys of `report --json`)."),
-    joint: str | None = typer.Option(None, "--joint", help="Sweeps: one number per point from the metric's "
-                                                           "joints: mean (default), max, or a joint's number or name."),
+    # Not a choice: a joint's number or name is the sweep's robot's, known only once its folder is read.
+    joint: str | None = typer.Option(
+        None, "--joint", metavar="|".join([*JOINT_AGGREGATES, "N", "NAME"]),
+        help=f"Sweeps: one number per point from the metric's joints: {', '.join(JOINT_AGGREGATES)}, or a joint's "
+             "number or name (default: mean)."),
 ) -> None:
     """Error, torque, observer and timing statistics of one run, per joint; or, for a sweep's folder,
     each strategy and parameter set over its seeds (mean ± std, worst case), the best point and figures."""
@@ -126,12 +134,12 @@ def compare(
 @interruptible
 def replay(
     log: Path = typer.Argument(..., help="A run log (.mcap) of `hilctl run`, simulated or from a bus."),
-    observer: str | None = typer.Option(None, "--observer", help="The observer to replay: none, eso, ekf-eso or "
-                                                                 "kf-eso (default: the run's)."),
+    observer: ObserverName | None = typer.Option(None, "--observer", help="The observer to replay (default: the "
+                                                                          "run's; auto: its strategy's own)."),
     set_: list[str] | None = typer.Option(
         None, "--set", metavar="KEY=VALUE",
         help="Override a key of the run's profile, e.g. --set observer.kalman.omega0=80 (repeatable)."),
-    controller: str | None = typer.Option(
+    controller: StrategyName | None = typer.Option(
         None, "--controller", "-c", help="Also the torque this strategy would have commanded on the replayed "
                                          "estimates, open loop (default: the run's own)."),
     out: Path | None = typer.Option(None, "--out", "-o", help="The new log (default: beside LOG, "
@@ -142,7 +150,7 @@ def replay(
     cycle layout, naming the source log and its hash; report and compare read it like any other."""
     from hilctl.replay import replay as replay_run
 
-    result = replay_run(log, set_ or [], observer, controller, out)
+    result = replay_run(log, set_ or [], name_of(observer), name_of(controller), out)
     meta = result.replayed.metadata
     speed = result.simulated_s / result.wall_s if result.wall_s > 0 else float("inf")
     console.print(f"replayed {result.cycles} cycles ({result.simulated_s:.2f} s of run) through "
@@ -170,13 +178,13 @@ def sweep(
                                                                               "(default 0)."),
     seeds: str | None = typer.Option(None, "--seeds", help="Noise seeds of every point: N (0…N−1), A..B or a,b,c "
                                                            "(default: the profile's seed)."),
-    controller: list[str] | None = typer.Option(None, "--controller", "-c", help="Strategies to sweep "
-                                                "(repeatable; default: the profile's controllers)."),
+    controller: list[StrategyName] | None = typer.Option(None, "--controller", "-c", help="Strategies to sweep "
+                                                          "(repeatable; default: the profile's controllers)."),
     duration: float | None = typer.Option(None, "--duration", help="Run length of every point in s."),
     no_logs: bool = typer.Option(False, "--no-logs", help="Metrics only: keep each point's cycles in memory "
                                                           "instead of writing its MCAP log (same numbers)."),
-    backend: str = typer.Option("local", "--backend", help="local (worker processes) or dask (Dask distributed: "
-                                                           "a local cluster, or the scheduler at --address)."),
+    backend: BackendName = typer.Option("local", "--backend", help=listed(f"{name} ({what})" for name, what
+                                                                          in SWEEP_BACKENDS.items()) + "."),
     workers: int | None = typer.Option(None, "--workers", "-j", min=1, help="Worker processes (default: every "
                                                                             "core); not used with --address."),
     address: str | None = typer.Option(None, "--address", help="Dask scheduler, e.g. tcp://10.0.0.5:8786."),
@@ -200,8 +208,7 @@ def sweep(
     from hilctl.sweep_report import summarise, summary_view
     from hilctl.sweep_spec import spec_from
 
-    if backend not in ("local", "dask"):
-        raise HilctlError(f"--backend {backend}: expected local or dask")
+    backend, controller = name_of(backend), name_of(controller)
     if address is not None and backend != "dask":
         raise HilctlError("--address needs --backend dask")
     spec = spec_from(sweep_file, profile, set_ or [], grid or [], random_ or [], samples, sample_seed, seeds,

@@ -3,6 +3,7 @@ signal handling, the progress bar and JSON output."""
 
 from __future__ import annotations
 
+import enum
 import functools
 import signal
 import sys
@@ -10,20 +11,77 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
+from typer.core import TyperGroup
 
+import hilctl
 from hilctl.errors import HilctlError
+from hilctl.registry import CONTROLLERS, OBSERVER_KINDS, SWEEP_BACKENDS
 from hilctl.text import plain, shown
 
+try:  # Typer 0.22 and later carry their own click
+    from typer._click.exceptions import NoArgsIsHelpError, UsageError
+except ImportError:  # pragma: no cover - older Typer, on click itself
+    from click.exceptions import NoArgsIsHelpError, UsageError
+
+
+class _Commands(TyperGroup):
+    """A bad option or value is one line and exit 2, as every other bad input of hilctl's (Typer would
+    print the usage and a panel); `hilctl` alone still shows the help."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except UsageError as exc:
+            if isinstance(exc, NoArgsIsHelpError):
+                raise
+            where = exc.ctx.command_path if exc.ctx is not None else "hilctl"
+            message = " ".join(exc.format_message().split()).replace("Value error, ", "")
+            raise HilctlError(plain(f"{message} (see {where} --help)")) from None
+
+
 app = typer.Typer(
+    cls=_Commands,
     help="Trajectory-tracking experiments (EKF-ESO + NFTSMC) on a six-axis arm, simulated or over CAN.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,
     pretty_exceptions_enable=False,
 )
 # No emoji codes: text such as "loguniform:-1:1" must print as typed, not as a thumbs-down.
 console = Console(emoji=False)
 err_console = Console(stderr=True, emoji=False)
 interrupt_state = {"seen": None, "said": False}  # the last interrupting signal (even one a library swallowed); told?
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        console.print(f"hilctl {hilctl.__version__}", markup=False, highlight=False)
+        raise typer.Exit()
+
+
+@app.callback()
+def _options(
+    version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                 help="Print hilctl's version and exit."),
+) -> None:
+    pass
+
+
+def choices(name: str, names) -> type[enum.Enum]:
+    """An enumeration of a registry's names: Typer lists it in --help, completes it in the shell and
+    refuses any other value. Commands get its members; `.value` is the name."""
+    return enum.Enum(name, {n: n for n in names}, type=str)
+
+
+StrategyName = choices("StrategyName", CONTROLLERS)
+ObserverName = choices("ObserverName", ("auto", *OBSERVER_KINDS))  # auto: the strategy's own
+BackendName = choices("BackendName", SWEEP_BACKENDS)
+
+
+def name_of(choice):
+    """The name behind a member of `choices`; None, a name already, or a list of either, as names."""
+    if isinstance(choice, (list, tuple)):
+        return [name_of(c) for c in choice]
+    return getattr(choice, "value", choice)
 
 
 def interruptible(command):

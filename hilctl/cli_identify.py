@@ -67,7 +67,7 @@ def identify_command(profile: str, out: Path, set_: list[str], emulate: bool, ye
     logs = []
     for what, exp in experiments:
         checkpoint()
-        if exp.on_can:
+        if exp.plant_kind.on_bus:
             preflight(exp, yes)
         with progress_bar() as bar:
             task = bar.add_task(f"{shown(lp.source.stem)} · {what}", total=exp.n_cycles, sim=0.0)

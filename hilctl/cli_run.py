@@ -10,12 +10,14 @@ import typer
 from rich.table import Table
 
 from hilctl.cli_app import (
+    StrategyName,
     app,
     checkpoint,
     console,
     err_console,
     interrupt_state,
     interruptible,
+    name_of,
     progress_bar,
     show_comparison,
     stop_on,
@@ -32,9 +34,8 @@ def run(
         None, "--set", metavar="KEY=VALUE",
         help="Override any profile key, dotted, e.g. --set observer.kalman.omega0=30 (repeatable)."),
     duration: float | None = typer.Option(None, "--duration", help="Run length in seconds (profile: duration_s)."),
-    controller: str | None = typer.Option(
-        None, "--controller", "-c",
-        help="Run only this strategy: nftsmc, e-nftsmc, e-e-nftsmc or ctc-pd (profile: controllers)."),
+    controller: StrategyName | None = typer.Option(
+        None, "--controller", "-c", help="Run only this strategy (profile: controllers)."),
     seed: int | None = typer.Option(None, "--seed", help="Seed of the measurement noise (profile: seed)."),
     emulate: bool = typer.Option(
         False, "--emulate", help="CAN profiles: run the whole CAN path against an emulated arm in a process of "
@@ -67,6 +68,7 @@ def run(
     from hilctl.experiment import Experiment, writable_log_dir
     from hilctl.profile import load_profile
 
+    controller = name_of(controller)
     options = {
         "duration_s": (f"--duration {duration}", duration),
         "controllers": (f"--controller {controller}", None if controller is None else [controller]),
@@ -102,7 +104,7 @@ def _run_all(lp, experiments, yes: bool) -> tuple[list, bool]:
     faulted, results = False, []
     for exp in experiments:
         checkpoint()
-        if exp.on_can:
+        if exp.plant_kind.on_bus:
             preflight(exp, yes)
         with progress_bar() as bar:
             task = bar.add_task(f"{shown(lp.source.stem)} · {exp.controller}", total=exp.n_cycles, sim=0.0)

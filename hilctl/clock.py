@@ -7,6 +7,11 @@ from __future__ import annotations
 class SimClock:
     """Stepped simulation time: cycle k is at k·dt, and the next cycle starts as soon as the machine can."""
 
+    # No wall clock to keep up with: never late, nothing skipped (hilctl.seams.Clock).
+    realtime = paced = overran = False
+    missed = missed_now = 0
+    lateness = 0.0
+
     def __init__(self, dt: float):
         self.dt = dt
         self.k = 0
@@ -24,6 +29,8 @@ class SimClock:
 class _WallClock:
     """Cycles against the wall clock from start(): k, the counts of missed periods and the lateness, the
     scheduled time k·dt. Subclasses say how a cycle waits for its deadline (wait_next)."""
+
+    realtime = paced = overran = False  # each subclass sets what it keeps to (RealTimeClock: its overruns too)
 
     def __init__(self, dt: float, time_source=None):
         """time_source: what has perf_counter() and sleep() (the time module; a fake one in tests)."""

@@ -158,20 +158,3 @@ class ComputedTorquePD(Controller):
         ed = qd_d - qd_hat
         qdd_cmd = qdd_d + self.kp * e + self.kd * ed - a_hat
         return self.torque(q_hat, qd_hat, qdd_cmd), e, self._zero
-
-
-@dataclass(frozen=True)
-class Preset:
-    """A named strategy: which reaching law and which observer (observer.kind: auto picks this one)."""
-
-    reaching: str | None  # "classic", "improved", or None for a controller without a surface
-    observer: str
-    description: str
-
-
-PRESETS: dict[str, Preset] = {
-    "nftsmc": Preset("classic", "none", "NFTSMC, classic reaching law, measured q, finite-difference q̇"),
-    "e-nftsmc": Preset("improved", "eso", "E-NFTSMC, improved reaching law with Han's ESO"),
-    "e-e-nftsmc": Preset("improved", "ekf-eso", "E-E-NFTSMC, improved reaching law with the EKF-ESO (the paper's)"),
-    "ctc-pd": Preset(None, "none", "computed-torque PD baseline"),
-}

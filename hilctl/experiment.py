@@ -20,7 +20,8 @@ import yaml
 
 import hilctl
 from hilctl import observers as obs
-from hilctl.builders import load_robot, make_controller, make_observer, make_plant, make_trajectory, per_joint
+from hilctl import seams
+from hilctl.builders import load_robot, make_controller, make_observer, make_trajectory, per_joint
 from hilctl.canrun import EMULATE_MODES, CanSession, bus_load, injected_faults, make_driver
 from hilctl.clock import PacedClock, RealTimeClock, SimClock, tune_for_realtime, untune
 from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
@@ -31,6 +32,7 @@ from hilctl.log import LogExists, RunLog
 from hilctl.log_format import FRAMES_TOPIC, TIMING_TOPIC, TORQUE_LAG
 from hilctl.loop import LoopOutcome, LoopParts, compile_kernels, run_loop, signals_held
 from hilctl.model import Robot
+from hilctl.plants import PlantKind, plant_kind
 from hilctl.profile import LoadedProfile
 from hilctl.safety import Shaper, Supervisor
 from hilctl.stats import JointSummary, RunStats
@@ -55,7 +57,7 @@ class RunResult:
     simulated_s: float
     replies: object = None  # CAN runs: hilctl.plants.can.ReplyCounts
     notes: list[str] = field(default_factory=list)  # what real-time tuning could not do
-    log: object = None  # what wrote the log (a RunLog, or the in-memory log of a sweep without logs)
+    log: seams.Log | None = None  # what wrote the log (a RunLog, or the in-memory log of a sweep without logs)
 
 
 def log_path_for(log_dir: Path, profile_name: str, controller: str, now: datetime) -> Path:
@@ -118,13 +120,14 @@ class Experiment:
 
     def __init__(self, lp: LoadedProfile, controller: str, emulate: bool | str = False,
                  interface: str | None = None, channel: str | None = None, paced: bool = False,
-                 trajectory=None):
+                 trajectory: seams.Trajectory | None = None):
         """emulate: False (the profile's bus), True (an emulated arm in its own process; in this one on
         `interface` virtual), or one of hilctl.canrun.EMULATE_MODES. paced: a simulation runs at the wall
         clock's pace (a live view) instead of as fast as it can. trajectory: a reference to follow instead
         of the profile's (an identification's excitation), with `sample(t)` and `start_from(q0)`."""
         p = lp.profile
         self.lp, self.controller = lp, controller
+        self.plant_kind: PlantKind = (kind := plant_kind(lp))
         if emulate is True:
             emulate = "thread" if interface == "virtual" else "process"
         if emulate and emulate not in EMULATE_MODES:
@@ -146,22 +149,21 @@ class Experiment:
                                    "needs trajectory.blend_s > 0")
             if p.trajectory.blend_s > 0:
                 trajectory = BlendFromPose(trajectory, p.trajectory.blend_s, p.trajectory.relative)
-        self.on_can = p.plant.kind == "can"
         self.session = None
         self.consented = False  # set by whoever showed the preflight and got consent
-        if self.on_can:
+        if kind.on_bus:
             self.host = make_driver(lp, n)
             self.bus_load = bus_load(lp, self.host)
             if emulate:
                 injected_faults(lp, n)  # checked now, with the rest of the profile
-            self.plant = None
+        self.plant: seams.Plant | None = None if kind.build is None else kind.build(lp, robot, self.dt)
+        if kind.paced:
             clock = RealTimeClock(self.dt) if self.time is None else LockstepClock(self.dt, self.time)
         else:
-            self.plant = make_plant(lp, robot, self.dt)
             clock = PacedClock(self.dt) if paced else SimClock(self.dt)
-        self.paced = paced and not self.on_can
+        self.paced = paced and not kind.paced
         # The log's topics beyond /hil/cycle and /hil/events (a live view serves the same ones).
-        self.extra_topics = (TIMING_TOPIC, FRAMES_TOPIC) if self.on_can else (TIMING_TOPIC,) if self.paced else ()
+        self.extra_topics = kind.log_topics + ((TIMING_TOPIC,) if self.paced else ())
         self.live = None  # a hilctl.live.LiveServer, set by the caller: the run is served to viewers too
         self.parts = dict(
             observer=make_observer(self.observer_kind, p, robot, self.dt),
@@ -202,11 +204,12 @@ class Experiment:
             self.session.close()
 
     def run(self, progress: Callable[[int], None] | None = None, log_path: Path | None = None,
-            log_type: type = RunLog) -> RunResult:
+            log_type: seams.LogFactory = RunLog) -> RunResult:
         """log_path: where the log goes (default: a new time-stamped name in log.dir); log_type: what
         writes it, RunLog or anything with its interface (a sweep's in-memory log)."""
         lp, p = self.lp, self.lp.profile
-        if self.on_can:
+        kind = self.plant_kind
+        if kind.on_bus:
             self.connect()
             if self.session.needs_consent and not self.consented:
                 self.close()
@@ -215,7 +218,7 @@ class Experiment:
         started = time.perf_counter()
         metadata = run_metadata(lp, self.controller, self.observer_kind, self.robot, self.tau_max)
         records = {}
-        if self.on_can:
+        if kind.on_bus:
             metadata |= {"bus": self.session.describe(), "driver": p.driver.name,
                          "bus_load": f"{self.bus_load:.3f}", "emulated": str(bool(self.emulate)).lower(),
                          "emulator": self.emulate or "none"}
@@ -239,7 +242,7 @@ class Experiment:
                 for _ in range(100):
                     path = log_path or log_path_for(self.log_dir, lp.source.stem, self.controller, now)
                     try:
-                        log = log_type(path, self.robot.n, self.plant.has_truth, metadata, lossless=not self.on_can,
+                        log = log_type(path, self.robot.n, self.plant.has_truth, metadata, lossless=kind.lossless_log,
                                        extra_topics=self.extra_topics, records=records)
                         break
                     except LogExists:
@@ -261,9 +264,9 @@ class Experiment:
         notes: list[str] = []
         outcome: LoopOutcome | None = None
         switch_interval = sys.getswitchinterval()
-        realtime = getattr(self.parts["clock"], "realtime", False)
+        realtime = self.parts["clock"].realtime
         try:
-            if self.on_can:
+            if kind.on_bus:
                 self.session.transport.sink = lambda t, d, m: log.record(FRAMES_TOPIC, t, frame_record(t, d, m))
 
             def tune() -> None:
@@ -288,14 +291,14 @@ class Experiment:
                     gc.unfreeze()
                     untune()
                     sys.setswitchinterval(switch_interval)
-                if self.on_can:
+                if kind.on_bus:
                     counts = self.session.transport.counts
                     stopped_at = 0.0 if outcome is None else outcome.cycles * self.dt
                     log.event(stopped_at, "info", "replies",
                               f"expected {counts.expected}, missing {counts.missing}, late {counts.late}, "
                               f"malformed {counts.malformed}, foreign {counts.foreign}, "
                               f"send retries {counts.send_retries}")
-                    voltages = getattr(self.plant, "bus_voltage", {})
+                    voltages = self.session.plant.bus_voltage
                     if voltages:  # motors that report it (Mini Cheetah 7-byte replies): its range over the run
                         log.event(stopped_at, "info", "bus voltage", ", ".join(
                             f"joint {j + 1} {lo:.1f}–{hi:.1f} V" for j, (lo, hi) in sorted(voltages.items())))
@@ -314,7 +317,7 @@ class Experiment:
             transient_s=p.transient_s,
             wall_s=time.perf_counter() - started,
             simulated_s=outcome.cycles * self.dt,
-            replies=None if not self.on_can else self.session.transport.counts,
+            replies=self.session.transport.counts if kind.on_bus else None,
             notes=notes,
             log=run_log,
         )

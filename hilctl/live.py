@@ -20,6 +20,7 @@ import time
 import numpy as np
 import orjson
 
+from hilctl import seams
 from hilctl.cycle_codec import MESSAGE_NAME, CycleLayout, file_descriptor_set
 from hilctl.errors import HilctlError
 from hilctl.log_format import (
@@ -148,7 +149,7 @@ class LiveServer:
         """A message on a JSON topic, sent by the server's thread; never blocks."""
         self._queue.put((topic, log_time_ns, payload))
 
-    def tee(self, log) -> LiveLog:
+    def tee(self, log: seams.Log) -> LiveLog:
         served = None if self._layout is None else self._layout.fields
         if tuple(log.fields) != served:
             raise HilctlError(f"the live view serves {CYCLE_TOPIC} with fields {served}, but this run logs "
@@ -223,10 +224,10 @@ class LiveLog:
     the row as logged. /hil/timing: the record of each cycle sent. /can/frames: the frames of the cycle
     after each one sent (the next exchange). Events: all of them."""
 
-    def __init__(self, log, server: LiveServer):
+    def __init__(self, log: seams.Log, server: LiveServer):
         # The server's queue itself for the rows: write_cycle runs on the control thread, each cycle.
         self._log, self._server, self._queue, self._every = log, server, server._queue, server.every
-        self._start_ns = getattr(log, "start_ns", time.time_ns())
+        self._start_ns = log.start_ns
         self._countdown = 1  # the first cycle goes out
         self._sampled = False  # the cycle just written went out: its timing record and the next exchange follow
         self.fields = log.fields

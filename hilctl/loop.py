@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hilctl import seams
 from hilctl.errors import HilctlError, LogError, SafetyFault
 from hilctl.log_format import TIMING_TOPIC
 from hilctl.stats import RunStats
@@ -27,15 +28,17 @@ from hilctl.stats import RunStats
 
 @dataclass
 class LoopParts:
-    plant: object
-    observer: object
-    controller: object
-    shaper: object
-    supervisor: object
-    trajectory: object
-    clock: object
-    log: object
-    stats: object
+    """What each part must offer: hilctl.seams."""
+
+    plant: seams.Plant
+    observer: seams.Observer
+    controller: seams.Controller
+    shaper: seams.Shaper
+    supervisor: seams.Supervisor
+    trajectory: seams.Trajectory
+    clock: seams.Clock
+    log: seams.CycleLog
+    stats: seams.Stats
     inertia_times: Callable[[np.ndarray, np.ndarray], np.ndarray]
     n_cycles: int
 
@@ -55,7 +58,7 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
     Ctrl-C during it ends the run like one at any later moment."""
     plant, obs, ctrl, shaper, sup = parts.plant, parts.observer, parts.controller, parts.shaper, parts.supervisor
     traj, clock, log, stats = parts.trajectory, parts.clock, parts.log, parts.stats
-    truth = getattr(plant, "has_truth", False)
+    truth = plant.has_truth
     n = obs.q.shape[0]
     row = np.zeros((len(log.fields), n))
     REF, Y, EST, D, E, S, TAU_C, TAU = (_block(log.fields, *names) for names in ROW_BLOCKS)
@@ -72,10 +75,10 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
 
     # Stays so only if something unexpected (a bug) escapes the loop; the log still says so.
     reason, fault, interrupted = "aborted by an internal error", True, False
-    realtime = getattr(clock, "realtime", False)
+    realtime = clock.realtime
     perf = time.perf_counter
     # Timed: a real-time loop, or a simulation paced to the wall clock (its lateness is shown, not enforced).
-    timing = Timing(parts.n_cycles) if realtime or getattr(clock, "paced", False) else None
+    timing = Timing(parts.n_cycles) if realtime or clock.paced else None
     overruns = 0
     try:  # from here on torque may be enabled: every way out goes through plant.stop()
         if prepare is not None:
@@ -83,7 +86,7 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
         y = plant.start()
         obs.reset(y)
         shaper.reset()
-        if hasattr(traj, "start_from"):
+        if hasattr(traj, "start_from"):  # optional: a fixed reference (Sine) has none; see seams.Trajectory
             traj.start_from(y)
         log.event(0.0, "start", "run started", f"{parts.n_cycles} cycles")
         clock.start()
@@ -155,7 +158,7 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
     if progress is not None:
         progress(done)
     return LoopOutcome(cycles=done, reason=reason, fault=fault, interrupted=interrupted,
-                       timing=None if timing is None else timing.summary(getattr(clock, "missed", 0)))
+                       timing=None if timing is None else timing.summary(clock.missed))
 
 
 # The row's blocks, each a run of consecutive fields of the log's layout filled by one assignment.
@@ -172,7 +175,8 @@ def _block(fields: tuple[str, ...], *names: str) -> slice | int:
     return start if len(names) == 1 else slice(start, start + len(names))
 
 
-def compile_kernels(observer, trajectory, controller, supervisor, shaper, n: int) -> None:
+def compile_kernels(observer: seams.Observer, trajectory: seams.Trajectory, controller: seams.Controller,
+                    supervisor: seams.Supervisor, shaper: seams.Shaper, n: int) -> None:
     """One dry pass through a cycle's compute on a zero state. The first call of a compiled kernel
     compiles it (seconds, after an install) or loads it from the cache (≈ 0.3 s in all), which must
     happen before the bus is even opened, never in the first cycle of an arm holding itself up. The loop

@@ -14,8 +14,9 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from hilctl.controllers import PRESETS
 from hilctl.errors import ProfileError
+from hilctl.plants import PLANT_KINDS
+from hilctl.registry import CONTROLLERS, OBSERVER_KINDS
 from hilctl.safeio import check_name, read_regular
 
 # Hard limits on what a profile may be: a profile is small, hand-written text, and anything far past
@@ -52,7 +53,8 @@ def per_joint(item):
 PerJoint = per_joint(Signed)
 NonNegativePerJoint = per_joint(NonNegativeFloat)
 PositivePerJoint = per_joint(PositiveFloat)
-ControllerName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
+ControllerName = Literal[tuple(CONTROLLERS)]  # type: ignore[valid-type]
+PlantKindName = Literal[tuple(PLANT_KINDS)]  # type: ignore[valid-type]
 
 
 class Section(BaseModel):
@@ -122,7 +124,7 @@ class Friction(Section):
 
 
 class PlantConfig(Section):
-    kind: Literal["sim", "can"] = "sim"  # can: the arm on the bus of `bus`, spoken to by `driver`
+    kind: PlantKindName = "sim"  # can: the arm on the bus of `bus`, spoken to by `driver`
     substeps: Annotated[int, Field(ge=1, le=1000)] = 1
     uncertainty: Uncertainty = Uncertainty()
     friction: Friction = Friction()
@@ -207,7 +209,7 @@ class KalmanConfig(Section):
 
 
 class ObserverConfig(Section):
-    kind: Literal["auto", "none", "eso", "ekf-eso", "kf-eso"] = "auto"
+    kind: Literal[("auto", *OBSERVER_KINDS)] = "auto"  # type: ignore[valid-type]
     eso: EsoConfig = EsoConfig()
     kalman: KalmanConfig = KalmanConfig()
 
@@ -298,7 +300,7 @@ class Profile(Section):
     identify: IdentifyConfig = IdentifyConfig()
 
     def observer_for(self, controller: str) -> str:
-        return PRESETS[controller].observer if self.observer.kind == "auto" else self.observer.kind
+        return CONTROLLERS[controller].observer if self.observer.kind == "auto" else self.observer.kind
 
 
 class LoadedProfile(BaseModel):

@@ -21,13 +21,13 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from hilctl.controllers import PRESETS
 from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
 from hilctl.errors import HilctlError, LogError
 from hilctl.log import RunLog
 from hilctl.log_format import METADATA_CRC, TORQUE_LAG
 from hilctl.log_reader import LogData, read_log
 from hilctl.profile import LoadedProfile, profile_from_data
+from hilctl.registry import CONTROLLERS
 
 RESIDUAL_WINDOW_S = 0.04  # the smoothing fit's span for the residual: ±20 ms, well under the motion's periods
 RESIDUAL_ORDER = 3
@@ -163,8 +163,8 @@ def replay_log(log: LogData, sets: list[str] = (), observer: str | None = None,
     lp = lp or source_profile(log, sets, observer)
     p = lp.profile
     controller = controller or log.metadata.get("controller") or p.controllers[0]
-    if controller not in PRESETS:
-        raise HilctlError(f"--controller {controller}: unknown strategy; known: {', '.join(PRESETS)}")
+    if controller not in CONTROLLERS:
+        raise HilctlError(f"--controller {controller}: unknown strategy; known: {', '.join(CONTROLLERS)}")
     robot = load_robot(lp)
     n = robot.n
     f = log.fields

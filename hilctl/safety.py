@@ -6,10 +6,15 @@ over the velocity limit only torque pushing back into range passes → torque-ra
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from hilctl.errors import SafetyFault
 from hilctl.jit import kernel
+
+if TYPE_CHECKING:
+    from hilctl.seams import PlantHealth
 
 
 class Shaper:
@@ -87,14 +92,14 @@ class Supervisor:
         if gap > self.max_missed_periods * dt:
             raise SafetyFault(f"the loop stalled: {gap * 1e3:.0f} ms ({gap / dt:.0f} periods) without a cycle")
 
-    def check_plant(self, plant) -> None:
+    def check_plant(self, plant: PlantHealth) -> None:
         """Feedback health of a plant on a bus: a motor's fault flag, or a joint silent for too long."""
-        faults = getattr(plant, "faults", None)
+        faults = plant.faults
         if faults:
             j, text = min(faults.items())
             raise SafetyFault(f"joint {j + 1} reports a motor fault: {text}")
-        stale = getattr(plant, "stale_cycles", None)
-        if stale is not None and stale.size and stale.max() >= self.max_stale_cycles:
+        stale = plant.stale_cycles
+        if stale.size and stale.max() >= self.max_stale_cycles:
             j = int(np.argmax(stale))
             raise SafetyFault(f"no feedback from joint {j + 1} for {int(stale[j])} cycles")
 

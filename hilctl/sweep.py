@@ -39,6 +39,7 @@ from hilctl.profile import (
     LoadedProfile,
     Profile,
 )
+from hilctl.registry import SWEEP_BACKENDS
 from hilctl.sweep_folder import LOGS, TABLE, TIMING, Folder, PointResult, write_table
 from hilctl.sweep_plan import Point, Sweep, Task
 from hilctl.uncertainty import draw
@@ -58,6 +59,7 @@ class MemoryLog:
         self.path, self.n_joints = Path(path), int(n_joints)
         self.fields: tuple[str, ...] = CYCLE_FIELDS + (TRUTH_FIELDS if with_truth else ())
         self.metadata = dict(metadata)
+        self.start_ns = time.time_ns()  # as RunLog's: when the log was opened (t = 0 of a live view)
         self.failed: BaseException | None = None
         self.dropped = 0
         self.events: list[dict] = []
@@ -89,6 +91,9 @@ class MemoryLog:
     def record(self, topic: str, t: float, payload: dict) -> None:
         if topic == TIMING_TOPIC:
             self.timing.append(payload)
+
+    def writer_thread(self) -> int | None:
+        return None  # written on the loop's own thread
 
     def close(self) -> None:
         pass
@@ -196,6 +201,8 @@ def run_sweep(sweep: Sweep, folder: Folder, no_logs: bool = False, backend: str 
               on_result: Callable[[Point, PointResult], None] | None = None) -> Outcome:
     """Run the points not yet finished; each finished point's row is written as it comes back, so an
     interrupted sweep keeps them. Raises KeyboardInterrupt after stopping the workers."""
+    if backend not in SWEEP_BACKENDS:  # an error, never the local backend in its place
+        raise HilctlError(f"backend {backend!r}: unknown; expected one of {', '.join(SWEEP_BACKENDS)}")
     todo = [p for p in sweep.points if p.id not in folder.finished]
     by_id = {p.id: p for p in sweep.points}
     outcome = Outcome()

@@ -15,6 +15,7 @@ import numpy as np
 
 from hilctl.errors import ProfileError
 from hilctl.model import BUILTIN_MODELS
+from hilctl.plants import plant_kind
 from hilctl.profile import (
     LoadedProfile,
     load_profile,
@@ -145,7 +146,7 @@ def plan(spec: SweepSpec, max_points: int = MAX_POINTS) -> Sweep:
             options["controllers"] = (spec.labels.get("controllers", f"--controller {','.join(spec.controllers)}"),
                                       spec.controllers)
         lp = load_profile(spec.profile, spec.sets, options)
-        if lp.profile.plant.kind != "sim":
+        if plant_kind(lp).on_bus:
             raise ProfileError(f"{lp.source}: plant.kind = {lp.profile.plant.kind!r}: sweeps run simulated "
                                "profiles only (many runs at once, never on an arm)")
         resolved_combos.append(lp)

@@ -19,13 +19,14 @@ from rich.console import Group as RichGroup
 from rich.table import Table
 from rich.text import Text
 
-from hilctl.errors import HilctlError
+from hilctl.errors import HilctlError, ProfileError
+from hilctl.profile import read_yaml_mapping
+from hilctl.registry import JOINT_AGGREGATES
 from hilctl.render import SHOWN, short_joint
 from hilctl.report import METRICS, OBSERVER_METRICS
 from hilctl.sweep_folder import MANIFEST, POINTS, TABLE, columns, read_manifest, read_rows
 from hilctl.text import plain, shown
 
-AGGREGATES = ("mean", "max")  # over joints; or a joint's number or name
 MAX_BOXES = 30  # more groups than this and the box plot pools each strategy's
 
 
@@ -81,6 +82,29 @@ class SweepSummary:
     def params(self) -> list[str]:
         return list(self.manifest["params"])
 
+    def why_no_best(self) -> str:
+        """Why `best` is None, for people."""
+        clean = [g for g in self.groups if g.faults == 0 and len(g.values)]
+        if not clean:
+            return "every group has a fault or no completed run"
+        keys = {(g.controller, *(g.params[p] for p in self.params)) for g in clean}
+        rows = [r for r in self.rows if (r["controller"], *(r[p] for p in self.params)) in keys]
+        joints = self.manifest["joints"]
+        # An "_after" metric averages the samples at t ≥ transient_s: a run that ends sooner has none, while
+        # its whole-run twin (the same average from t = 0) still ranks it.
+        whole = self.metric.removesuffix("_after")
+        if whole == self.metric or not all(
+                not np.isfinite(_point_value(r, self.metric, self.joint, joints))
+                and np.isfinite(_point_value(r, whole, self.joint, joints)) for r in rows):
+            return f"{self.metric} is undefined in every group without a fault"
+        ran = max(float(r["simulated_s"]) for r in rows)
+        transients = _transients(self.folder, [r["point"] for r in rows])
+        transient = (f" of {min(transients):g} s" if len(set(transients)) == 1
+                     else f" of {min(transients):g}–{max(transients):g} s" if transients else "")
+        return (f"every run ended by {ran:g} s, before its transient_s{transient}: {self.metric}, measured after the "
+                f"transient, is undefined; rank on the whole run with `hilctl report {self.folder} --metric {whole}`, "
+                "or sweep runs longer than transient_s")
+
     def point_values(self) -> np.ndarray:
         """The metric of every row (NaN for a faulted run), in table order."""
         return np.array([_point_value(r, self.metric, self.joint, self.manifest["joints"]) if _completed(r)
@@ -116,8 +140,21 @@ def _describe_metric(metric: str) -> str:
     return {**METRICS, **OBSERVER_METRICS}[metric]
 
 
+def _transients(folder: Path, points: list[str]) -> list[float]:
+    """The transient_s of these points' profiles (points/ID.yaml), leaving out those that cannot be read."""
+    found = []
+    for point in points:
+        try:
+            value = read_yaml_mapping(folder / POINTS / f"{point}.yaml", "a point's profile").get("transient_s")
+        except ProfileError:
+            continue
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            found.append(float(value))
+    return found
+
+
 def _joint_choice(joint: str, joints: list[str]) -> str:
-    if joint in AGGREGATES:
+    if joint in JOINT_AGGREGATES:
         return joint
     names = [short_joint(j) for j in joints]
     if joint.isdigit() and 1 <= int(joint) <= len(joints):
@@ -125,8 +162,8 @@ def _joint_choice(joint: str, joints: list[str]) -> str:
     for name, short in zip(joints, names, strict=True):
         if joint in (name, short):
             return name
-    raise HilctlError(f"--joint {joint}: expected mean, max, a joint number 1–{len(joints)} or a name "
-                      f"({', '.join(names)})")
+    raise HilctlError(f"--joint {joint}: expected {', '.join(JOINT_AGGREGATES)}, a joint number 1–{len(joints)} "
+                      f"or a name ({', '.join(names)})")
 
 
 def _point_value(row: dict[str, str], metric: str, joint: str, joints: list[str]) -> float:
@@ -241,7 +278,7 @@ def summary_view(s: SweepSummary) -> RichGroup:
     parts = [Text(plain(f"{s.folder}: profile {m.get('profile')}, {', '.join(map(str, m['controllers']))}; "
                         f"{len(m['seeds'])} seeds ({_seed_text(m['seeds'])})"), style="dim"), table]
     if best is None:
-        parts.append(Text("best point: none (every group has a fault or no completed run)"))
+        parts.append(Text(plain(f"best point: none ({s.why_no_best()})")))
     else:
         where = ", ".join(f"{p}={best.params[p]}" for p in s.params)
         parts.append(Text(plain(f"best point: {best.controller}" + (f" at {where}" if where else ""))

@@ -12,7 +12,6 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from hilctl.controllers import PRESETS
 from hilctl.errors import ProfileError
 from hilctl.profile import (
     Profile,
@@ -20,6 +19,7 @@ from hilctl.profile import (
     load_yaml,
     read_yaml_mapping,
 )
+from hilctl.registry import CONTROLLERS
 
 # Keys a sweep sets itself, or must not vary: seeds and strategies are axes of their own, logs go
 # into the sweep's folder, and a sweep never drives hardware.
@@ -237,9 +237,9 @@ def spec_from(file: Path | None, profile: str | None, sets: list[str], grid: lis
     if seeds is not None:
         spec.seeds = parse_seeds(seeds, f"--seeds {seeds}")
     if controllers:
-        unknown = [c for c in controllers if c not in PRESETS]
+        unknown = [c for c in controllers if c not in CONTROLLERS]
         if unknown:
-            raise ProfileError(f"--controller {unknown[0]}: unknown strategy; known: {', '.join(PRESETS)}")
+            raise ProfileError(f"--controller {unknown[0]}: unknown strategy; known: {', '.join(CONTROLLERS)}")
         spec.controllers = list(controllers)
         spec.labels["controllers"] = f"--controller {','.join(controllers)}"
     if duration_s is not None:

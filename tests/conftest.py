@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import time
 
 import pytest
 
@@ -20,6 +21,21 @@ def pytest_report_header(config) -> str | None:
     from test_vcan import GUEST_CYCLE_S, RATE_HZ
 
     return f"vcan: a reference cycle takes {GUEST_CYCLE_S * 1e3:.2f} ms here, so the runs loop at {RATE_HZ:g} Hz"
+
+
+def wait_until(predicate, timeout: float = 60, interval: float = 0.02, what: str = ""):
+    """What `predicate()` returns once it is true, asked every `interval` s: the tests wait on a condition
+    (a log on disk, rows in a table, a process gone), never a fixed sleep. `timeout` is a generous deadline
+    against a hang, not a bound on speed: past it, an AssertionError names what did not happen. A predicate
+    may raise to give up at once (the program it waits on ended)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() >= deadline:
+            raise AssertionError(f"not within {timeout:g} s: {what or getattr(predicate, '__name__', predicate)}")
+        time.sleep(interval)
 
 
 @pytest.fixture(autouse=True)

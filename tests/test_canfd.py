@@ -9,7 +9,7 @@ import math
 import can
 import numpy as np
 import pytest
-from cli_calls import invoke, one_error_line
+from cli_calls import hilctl, invoke, one_error_line, start
 from test_can import WALL_CLOCK, disabled_ids, frames, run
 
 from hilctl.driver import fd_frame_bits
@@ -249,29 +249,21 @@ def test_hilctl_emulate_serves_fd_over_the_unix_socket_to_a_run_in_another_termi
     """`hilctl emulate --interface hilctl-unix --channel PATH` and `hilctl run --interface hilctl-unix` as
     two commands, canbus-fd at WALL_CLOCK's rate: the run passes the preflight, completes with every frame
     FD both ways, and the emulator stops cleanly on Ctrl-C, removing its socket."""
-    import os
     import signal
-    import subprocess
-
-    from test_can import HILCTL
 
     path = tmp_path / "bus"
-    env = {**os.environ, "COLUMNS": "250"}
-    emulator = subprocess.Popen([str(HILCTL), "emulate", "-p", "canbus-fd", "--interface", "hilctl-unix",
-                                 "--channel", str(path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                env=env)
+    emulator = start("emulate", "-p", "canbus-fd", "--interface", "hilctl-unix", "--channel", path, cwd=tmp_path)
     try:
         banner = emulator.stdout.readline()  # printed once the arm answers
         assert f"on hilctl-unix:{path}" in banner, banner + emulator.stderr.read() if emulator.poll() else banner
         assert f"--interface hilctl-unix --channel {path}" in emulator.stdout.readline()
         logs = tmp_path / "logs"
-        proc = subprocess.run([str(HILCTL), "run", "-p", "canbus-fd", "--interface", "hilctl-unix", "--channel",
-                               str(path), "--yes", "--duration", "1", "--set", f"log.dir={logs}",
-                               *[a for s in WALL_CLOCK for a in ("--set", s)]],
-                              capture_output=True, text=True, timeout=300, env=env)
-        assert proc.returncode == 0, proc.stderr
-        title = "".join(proc.stdout.split())  # the table's title wraps a long path, even inside it
-        assert f"preflight·hilctl-unix:{path}" in title and "Traceback" not in proc.stderr
+        call = hilctl("run", "-p", "canbus-fd", "--interface", "hilctl-unix", "--channel", path, "--yes",
+                      "--duration", "1", "--set", f"log.dir={logs}", *[a for s in WALL_CLOCK for a in ("--set", s)],
+                      cwd=tmp_path, timeout=300)
+        assert call.code == 0, call.err
+        title = "".join(call.out.split())  # the table's title wraps a long path, even inside it
+        assert f"preflight·hilctl-unix:{path}" in title and "Traceback" not in call.err
         (log,) = logs.glob("*.mcap")
         assert {(f["fd"], f["brs"]) for f in frames(log)} == {(True, True)}
     finally:

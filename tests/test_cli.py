@@ -5,12 +5,9 @@ Runs are short (0.05-0.2 s simulated) and always write their logs under tmp_path
 
 from __future__ import annotations
 
-import os
 import re
 import signal
 import subprocess
-import sys
-import time
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
@@ -18,37 +15,26 @@ import numpy as np
 import orjson
 import pytest
 import yaml
+from cli_calls import HILCTL, hilctl, logs_in, ok, sole_error_line, start, wait_for_log
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 
 from hilctl import __version__ as HILCTL_VERSION
-from hilctl.controllers import PRESETS
 from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
 from hilctl.log_format import CYCLE_TOPIC, EVENT_TOPIC, METADATA_NAME
 from hilctl.log_reader import read_log
+from hilctl.registry import CONTROLLERS, JOINT_AGGREGATES, OBSERVER_KINDS, SWEEP_BACKENDS
 
-HILCTL = Path(sys.executable).with_name("hilctl")
 PAPER_CONTROLLERS = ["nftsmc", "e-nftsmc", "e-e-nftsmc"]
 N_JOINTS = 6
 JOINTS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
 LOG_NAME = re.compile(r"^(?P<stamp>\d{8}-\d{6})-(?P<profile>[a-z]+)-(?P<controller>[a-z-]+)\.mcap$")
 
 
-def hilctl(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    # A wide terminal so rich neither wraps nor truncates the text under test.
-    env = {**os.environ, "COLUMNS": "250", "LINES": "50", "NO_COLOR": "1", "TERM": "dumb"}
-    return subprocess.run([str(HILCTL), *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=120)
-
-
-def run_ok(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    proc = hilctl("run", *args, cwd=cwd)
-    assert proc.returncode == 0, f"exit {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
-    assert "Traceback" not in proc.stderr
-    return proc
-
-
-def logs_in(folder: Path) -> list[Path]:
-    return sorted(folder.glob("*.mcap")) if folder.exists() else []
+def run_ok(*args: str, cwd: Path):
+    """`hilctl run ARGS` (cli_calls.ENV: a wide terminal, so rich neither wraps nor truncates the text under
+    test), exit 0 without a traceback."""
+    return ok(hilctl("run", *args, cwd=cwd))
 
 
 def protobuf_class(schema):
@@ -90,11 +76,11 @@ def work(tmp_path: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def sim_run(tmp_path_factory) -> tuple[subprocess.CompletedProcess, Path]:
+def sim_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("sim_run")
     log_dir = root / "logs"
-    proc = run_ok("--profile", "sim", "--duration", "0.2", "--set", f"log.dir={log_dir}", cwd=root)
-    return proc, log_dir
+    call = run_ok("--profile", "sim", "--duration", "0.2", "--set", f"log.dir={log_dir}", cwd=root)
+    return call, log_dir
 
 
 # --- help and listing -----------------------------------------------------------------------------
@@ -105,23 +91,23 @@ def test_entry_point_is_installed():
 
 
 def test_top_level_help(work):
-    proc = hilctl("--help", cwd=work)
-    assert proc.returncode == 0
-    assert "Usage: hilctl" in proc.stdout
-    assert "run" in proc.stdout and "profiles" in proc.stdout
+    call = hilctl("--help", cwd=work)
+    assert call.code == 0
+    assert "Usage: hilctl" in call.out
+    assert "run" in call.out and "profiles" in call.out
 
 
 def test_run_help_lists_the_options(work):
-    proc = hilctl("run", "--help", cwd=work)
-    assert proc.returncode == 0, proc.stderr
+    call = hilctl("run", "--help", cwd=work)
+    assert call.code == 0, call.err
     for option in ("--profile", "--set", "--duration", "--controller", "--seed"):
-        assert option in proc.stdout, option
+        assert option in call.out, option
 
 
 def test_profiles_lists_the_shipped_ones_with_descriptions(work):
-    proc = hilctl("profiles", cwd=work)
-    assert proc.returncode == 0, proc.stderr
-    lines = {line.split()[0]: " ".join(line.split()[1:]) for line in proc.stdout.splitlines() if line.strip()}
+    call = hilctl("profiles", cwd=work)
+    assert call.code == 0, call.err
+    lines = {line.split()[0]: " ".join(line.split()[1:]) for line in call.out.splitlines() if line.strip()}
     for name in ("sim", "paper"):
         description = yaml.safe_load((Path(__file__).parents[1] / "profiles" / f"{name}.yaml").read_text())[
             "description"]
@@ -131,19 +117,84 @@ def test_profiles_lists_the_shipped_ones_with_descriptions(work):
 def test_profiles_includes_local_profiles(work):
     (work / "profiles").mkdir()
     (work / "profiles" / "mine.yaml").write_text("description: my own profile\nextends: sim\n")
-    proc = hilctl("profiles", cwd=work)
-    assert proc.returncode == 0, proc.stderr
-    assert re.search(r"^\s*mine\s+my own profile\s*$", proc.stdout, re.M), proc.stdout
-    assert re.search(r"^\s*sim\s", proc.stdout, re.M)
+    call = hilctl("profiles", cwd=work)
+    assert call.code == 0, call.err
+    assert re.search(r"^\s*mine\s+my own profile\s*$", call.out, re.M), call.out
+    assert re.search(r"^\s*sim\s", call.out, re.M)
+
+
+# --- version, names, completion ---------------------------------------------------------------------
+
+# The options that take a name, and the names: the registries', never a list of the command line's own.
+NAMED_OPTIONS = [
+    ("run", "--controller", list(CONTROLLERS)),
+    ("replay", "--controller", list(CONTROLLERS)),
+    ("sweep", "--controller", list(CONTROLLERS)),
+    ("replay", "--observer", ["auto", *OBSERVER_KINDS]),
+    ("sweep", "--backend", list(SWEEP_BACKENDS)),
+]
+
+
+def test_version_prints_the_packages_version(work):
+    call = ok(hilctl("--version", cwd=work))
+    assert call.out == f"hilctl {HILCTL_VERSION}\n" and call.err == ""
+
+
+@pytest.mark.parametrize("command, option, names", [
+    *NAMED_OPTIONS,
+    ("report", "--joint", [*JOINT_AGGREGATES, "N", "NAME"]),  # joints' own names: the sweep's, at run time
+], ids=lambda x: x if isinstance(x, str) else None)
+def test_help_lists_the_names_an_option_takes(work, command, option, names):
+    out = ok(hilctl(command, "--help", cwd=work)).out
+    (line,) = [line for line in out.splitlines() if re.match(rf"^\W*{option}\b", line)]
+    assert re.search(rf"[<\[\s]{re.escape('|'.join(names))}[>\]\s]", line), line
+
+
+@pytest.mark.parametrize("command, option, names", NAMED_OPTIONS, ids=lambda x: x if isinstance(x, str) else None)
+def test_an_unknown_name_is_one_line_naming_the_known_ones_and_exit_2(work, command, option, names):
+    args = [command, *(["LOG.mcap"] if command == "replay" else []), option, "nope"]
+    call = hilctl(*args, cwd=work)
+    assert call.code == 2, f"exit {call.code}\nstdout:\n{call.out}\nstderr:\n{call.err}"
+    sole_error_line(call, f"'{option}'", "'nope' is not one of", *(f"'{name}'" for name in names))
+    assert not any(work.iterdir())  # refused before anything is read or made
+
+
+@pytest.mark.parametrize("args, parts", [
+    (["report", "x.mcap", "--band", "wide"], ["'--band'", "number", "hilctl report --help"]),
+    (["run", "--frobnicate"], ["No such option: --frobnicate", "hilctl run --help"]),
+    (["sweep", "--workers", "0"], ["'--workers'", "hilctl sweep --help"]),
+], ids=["not-a-number", "unknown-option", "out-of-range"])
+def test_any_bad_option_is_one_line_naming_it_and_exit_2(work, args, parts):
+    """Not Typer's usage and panel: one line, the option, and where the help is."""
+    call = hilctl(*args, cwd=work)
+    assert call.code == 2, f"exit {call.code}\nstdout:\n{call.out}\nstderr:\n{call.err}"
+    sole_error_line(call, *parts)
+    assert not any(work.iterdir())
+
+
+def test_shell_completion_is_offered_and_completes_the_names(work):
+    out = ok(hilctl("--help", cwd=work)).out
+    assert "--install-completion" in out and "--show-completion" in out
+    script = ok(hilctl("--show-completion", "bash", cwd=work)).out
+    assert "_HILCTL_COMPLETE=complete_bash" in script and "complete " in script
+    for command, option, names in NAMED_OPTIONS:
+        words = ["hilctl", command, option, ""]
+        call = ok(hilctl(cwd=work, env={"_HILCTL_COMPLETE": "complete_bash", "COMP_WORDS": " ".join(words),
+                                        "COMP_CWORD": str(len(words) - 1)}))
+        assert call.out.split() == names, (command, option, call.out)
+    words = ["hilctl", "run", "--controller", "e-"]
+    call = ok(hilctl(cwd=work, env={"_HILCTL_COMPLETE": "complete_bash", "COMP_WORDS": " ".join(words),
+                                    "COMP_CWORD": "3"}))
+    assert call.out.split() == [name for name in CONTROLLERS if name.startswith("e-")]
 
 
 # --- a sim run ------------------------------------------------------------------------------------
 
 
 def test_sim_run_prints_a_per_joint_table_and_the_log_path(sim_run):
-    proc, log_dir = sim_run
+    call, log_dir = sim_run
     (path,) = logs_in(log_dir)
-    out = proc.stdout
+    out = call.out
     assert "e-e-nftsmc" in out and "ekf-eso" in out
     for i, joint in enumerate(JOINTS, start=1):
         row = re.search(rf"{i} {joint}\b(.*)$", out, re.M)
@@ -208,7 +259,7 @@ def test_sim_run_log_reads_back(sim_run):
 def test_paper_run_writes_one_log_per_strategy(work, tmp_path):
     log_dir = tmp_path / "logs"
     before = datetime.now(timezone.utc).replace(microsecond=0)
-    proc = run_ok("--profile", "paper", "--duration", "0.1", "--set", f"log.dir={log_dir}", cwd=work)
+    call = run_ok("--profile", "paper", "--duration", "0.1", "--set", f"log.dir={log_dir}", cwd=work)
     after = datetime.now(timezone.utc)
     paths = logs_in(log_dir)
     assert len(paths) == 3, paths
@@ -220,18 +271,18 @@ def test_paper_run_writes_one_log_per_strategy(work, tmp_path):
         stamp = datetime.strptime(m["stamp"], "%Y%m%d-%H%M%S").replace(tzinfo=timezone.utc)
         assert before - timedelta(seconds=1) <= stamp <= after, (stamp, before, after)  # UTC, not local
         by_controller[m["controller"]] = path
-        assert str(path) in proc.stdout
+        assert str(path) in call.out
     assert sorted(by_controller) == sorted(PAPER_CONTROLLERS)
     for controller, path in by_controller.items():
         cycles, events, meta = read_raw(path)
         assert len(cycles) == 100
         assert meta["controller"] == controller
-        assert meta["observer"] == PRESETS[controller].observer
+        assert meta["observer"] == CONTROLLERS[controller].observer
         assert meta["profile_name"] == "paper"
         assert yaml.safe_load(meta["profile"])["controllers"] == [controller]
         assert {"start", "stop"} <= {e["kind"] for e in events}
     # The summaries come out in the profile's order.
-    positions = [proc.stdout.index(f"paper · {c} (observer") for c in PAPER_CONTROLLERS]
+    positions = [call.out.index(f"paper · {c} (observer") for c in PAPER_CONTROLLERS]
     assert positions == sorted(positions)
 
 
@@ -289,7 +340,7 @@ def write_malformed(tmp_path: Path) -> Path:
     (["--set", "nope=1"], ["--set nope=1", "unknown key"]),
     (["--duration", "0"], ["--duration", "greater than 0"]),
     (["--duration", "-1"], ["--duration", "greater than 0"]),
-    (["--controller", "nope"], ["--controller nope", "e-e-nftsmc"]),
+    (["--controller", "nope"], ["'--controller'", "'nope' is not one of", *(f"'{c}'" for c in CONTROLLERS)]),
     (["--seed", "-1"], ["--seed -1"]),
     (["--set", "rate_hz.x=1"], ["--set rate_hz.x=1", "not a section"]),
     (["--set", "rate_hz"], ["--set 'rate_hz'", "KEY=VALUE"]),
@@ -311,52 +362,43 @@ def test_bad_input_is_one_error_line_and_exit_2(work, tmp_path, args, expected):
         args = [str(path) if a == "MISSING" else a for a in args]
         expected = [*expected, str(path)]
     short = [] if "--duration" in args else ["--duration", "0.05"]  # should the error not come, stay short
-    proc = hilctl("run", *args, *short, "--set", f"log.dir={log_dir}", cwd=work)
-    assert proc.returncode == 2, f"exit {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
-    assert "Traceback" not in proc.stderr + proc.stdout
-    lines = proc.stderr.splitlines()
-    assert len(lines) == 1, proc.stderr
-    assert lines[0].startswith("hilctl: error: ")
-    for text in expected:
-        assert text in lines[0], (text, lines[0])
+    call = hilctl("run", *args, *short, "--set", f"log.dir={log_dir}", cwd=work)
+    assert call.code == 2, f"exit {call.code}\nstdout:\n{call.out}\nstderr:\n{call.err}"
+    sole_error_line(call, *expected)
     assert not log_dir.exists() or not any(log_dir.iterdir())
     assert not (work / "logs").exists()
 
 
 def test_unknown_command_is_a_usage_error(work, tmp_path):
     log_dir = tmp_path / "logs"
-    proc = hilctl("frobnicate", "--set", f"log.dir={log_dir}", cwd=work)
-    assert proc.returncode == 2
-    assert "Traceback" not in proc.stderr + proc.stdout
-    assert "frobnicate" in proc.stderr
+    call = hilctl("frobnicate", "--set", f"log.dir={log_dir}", cwd=work)
+    assert call.code == 2
+    assert "Traceback" not in call.err + call.out
+    assert "frobnicate" in call.err
     assert not log_dir.exists()
     assert not (work / "logs").exists()
 
 
 def test_unknown_option_is_a_usage_error(work, tmp_path):
-    proc = hilctl("run", "--frobnicate", cwd=work)
-    assert proc.returncode == 2
-    assert "Traceback" not in proc.stderr + proc.stdout
+    call = hilctl("run", "--frobnicate", cwd=work)
+    assert call.code == 2
+    assert "Traceback" not in call.err + call.out
     assert not (work / "logs").exists()
 
 
 def test_no_arguments_shows_help(work):
-    proc = hilctl(cwd=work)
-    assert proc.returncode == 2  # no_args_is_help: click's usage-error exit code
-    assert "Traceback" not in proc.stderr + proc.stdout
-    assert "Usage: hilctl" in proc.stdout + proc.stderr
+    call = hilctl(cwd=work)
+    assert call.code == 2  # no_args_is_help: click's usage-error exit code
+    assert "Traceback" not in call.err + call.out
+    assert "Usage: hilctl" in call.out + call.err
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_an_interrupted_run_closes_its_log_with_the_reason(tmp_path, sig):
     """Ctrl-C or SIGTERM mid-run: exit 130 within a couple of seconds, a complete, readable log up to the
     interruption with a stop event that says why."""
-    proc = subprocess.Popen([str(HILCTL), "run", "--duration", "60", "--set", f"log.dir={tmp_path}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 30
-    while not list(tmp_path.glob("*.mcap")) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    time.sleep(1.0)  # well inside the loop
+    proc = start("run", "--duration", "60", "--set", f"log.dir={tmp_path}", cwd=tmp_path)
+    wait_for_log(proc, tmp_path, min_bytes=20_000)  # a chunk of cycles on disk: well inside the loop
     proc.send_signal(sig)
     try:
         _, err = proc.communicate(timeout=5)
@@ -376,10 +418,10 @@ def test_an_interrupted_run_closes_its_log_with_the_reason(tmp_path, sig):
 def test_a_safety_fault_stops_the_run_and_is_in_the_log(tmp_path):
     """A supervision fault ends the run: exit 1, the reason on screen, and a readable log that holds every
     cycle up to the fault and a fault event with the same reason."""
-    proc = subprocess.run([str(HILCTL), "run", "--duration", "1", "--set", f"log.dir={tmp_path}",
-                           "--set", "safety.max_tracking_error=0.001"], capture_output=True, text=True)
-    assert proc.returncode == 1
-    assert "Traceback" not in proc.stderr and "tracking error" in proc.stderr
+    call = hilctl("run", "--duration", "1", "--set", f"log.dir={tmp_path}", "--set", "safety.max_tracking_error=0.001",
+                  cwd=tmp_path)
+    assert call.code == 1
+    assert "Traceback" not in call.err and "tracking error" in call.err
     (path,) = tmp_path.glob("*.mcap")
     log = read_log(path)
     assert log.complete and 0 < len(log.k) < 1000
@@ -395,8 +437,7 @@ def test_a_safety_fault_stops_the_run_and_is_in_the_log(tmp_path):
 
 def test_hilctl_emulate_serves_until_interrupted(tmp_path):
     """`hilctl emulate` starts the emulated arm on the profile's driver and stops cleanly on Ctrl-C."""
-    proc = subprocess.Popen([str(HILCTL), "emulate", "-p", "canbus", "--interface", "virtual", "--channel", "x"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start("emulate", "-p", "canbus", "--interface", "virtual", "--channel", "x", cwd=tmp_path)
     banner = proc.stdout.readline()  # printed once the arm answers: the readiness signal
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=30)
@@ -424,7 +465,7 @@ class _Exp:
     def __init__(self, session):
         from hilctl.profile import load_profile
 
-        self.session, self.bus_load, self.closed = session, 0.65, False
+        self.session, self.bus_load, self.closed, self.consented = session, 0.65, False, False
         self.lp = load_profile("canbus")
 
     def connect(self):
@@ -446,8 +487,11 @@ def test_torque_on_a_real_bus_needs_consent(monkeypatch):
         cli_run.preflight(exp, yes=False)
     assert exp.closed
     monkeypatch.setattr(typer, "confirm", lambda *a, **k: pytest.fail("--yes must not prompt"))
-    cli_run.preflight(_Exp(_Session(consent=True)), yes=True)
-    cli_run.preflight(_Exp(_Session(consent=False)), yes=False)  # the in-process virtual bus: no prompt
+    with_yes, virtual = _Exp(_Session(consent=True)), _Exp(_Session(consent=False))
+    cli_run.preflight(with_yes, yes=True)
+    cli_run.preflight(virtual, yes=False)  # the in-process virtual bus: no prompt
+    for exp in (with_yes, virtual):  # past the preflight: consented, the bus left open for the run
+        assert exp.consented and not exp.closed
 
 
 def test_a_failed_preflight_refuses_torque_even_with_yes():

@@ -627,13 +627,23 @@ def test_shut_down_disables_every_drive(rigs):
     assert tail[-3:] == [0x0F, 0x07, 0x06]
 
 
-def test_shut_down_never_raises(rigs):
+def test_shut_down_never_raises(rigs, caplog):
+    """Best effort on every stop: shut_down returns whatever fails, says in the log what failed (so the
+    failure did happen), and leaves the driver out of its running state."""
     rig = rigs(params())
-    rig.driver.shut_down(rig.transport)  # before any bring-up
+    assert rig.driver.shut_down(rig.transport) is None  # before any bring-up
+    rig.barrier()
+    assert OPERATION_ENABLED not in rig.states() and rig.arm.on == [False] * N  # it enabled nothing
     rig.driver.bring_up(rig.transport)
     rig.transport.fail_sends = True
-    rig.driver.shut_down(rig.transport)  # the bus is gone
-    rig.driver.shut_down(object())  # not even a transport
+    caplog.clear()
+    assert rig.driver.shut_down(rig.transport) is None  # the bus is gone
+    assert "CiA 402 shut-down: exchange with controlwords" in caplog.text
+    quick_stop = frame(0x180 + NODES[3], "17 02 00 00 00 00 00 00")
+    assert rig.driver.decode(quick_stop)[1].fault is None  # no longer running: not a running drive's fault
+    caplog.clear()
+    assert rig.driver.shut_down(object()) is None  # not even a transport
+    assert "CiA 402 shut-down" in caplog.text
 
 
 def test_probe_reads_without_enabling(rigs):

@@ -588,10 +588,12 @@ def test_shut_down_sends_zero_torque_then_disable():
 def test_shut_down_never_raises():
     driver, transport = mit.MitDriver(damiao_params(), N), DeviceTransport(damiao_params())
     transport.fail_collect = True
-    driver.shut_down(transport)  # collect raises every time
+    assert driver.shut_down(transport) is None  # collect raises every time
     assert specials(transport.sent, mit.DISABLE) == CMD_IDS and not any(transport.arm.on)
     transport.fail_send = True
-    driver.shut_down(transport)
+    sent = len(transport.sent)
+    assert driver.shut_down(transport) is None  # send raises too
+    assert len(transport.sent) == sent and not any(transport.arm.on)  # nothing went out, nothing was enabled
 
 
 def test_shut_down_retries_disable_for_silent_joints():

@@ -11,8 +11,6 @@ from __future__ import annotations
 import json
 import random
 import signal
-import subprocess
-import sys
 import tempfile
 import time
 import typing
@@ -22,7 +20,7 @@ import numpy as np
 import orjson
 import pytest
 import yaml
-from cli_calls import check_contract, invoke, start
+from cli_calls import check_contract, interpreter_start_s, invoke, start, wait_for_log
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel
@@ -356,12 +354,6 @@ def test_broken_sweep_folders_keep_the_contract_in_the_sweep_report(fuzz_dir):
 INTERRUPTED = ("hilctl: interrupted", "run stopped: interrupted (SIGINT)")
 
 
-def interpreter_start_s() -> float:
-    started = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "pass"], check=True)
-    return time.perf_counter() - started
-
-
 def test_ctrl_c_at_random_moments_of_a_simulated_run(tmp_path):
     """From the first moments (imports, kernels) to the run's end: exit 130 with one line and a whole
     log if there is one, or a completed run."""
@@ -370,6 +362,7 @@ def test_ctrl_c_at_random_moments_of_a_simulated_run(tmp_path):
         folder = tmp_path / str(i)
         folder.mkdir()
         proc = start("run", "-p", "sim", "--duration", "3", cwd=folder)
+        # A fixed sleep kept on purpose: the random moment is the stimulus under test, not a wait for a state.
         time.sleep(base * 1.5 + rng.uniform(0.0, 2.0))
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=120)
@@ -413,16 +406,8 @@ def test_ctrl_c_at_random_moments_of_an_emulated_can_run(tmp_path, min_bytes):
     rng = random.Random(min_bytes)
     sets = [arg for setting in CAN_TEST_SETTINGS for arg in ("--set", setting)]
     proc = start("run", "-p", "canbus", "--emulate", "--yes", "--duration", "60", *sets, cwd=tmp_path)
-    deadline = time.monotonic() + 120
-    log = None
-    while time.monotonic() < deadline and proc.poll() is None:
-        found = list((tmp_path / "logs").glob("*.mcap")) if (tmp_path / "logs").exists() else []
-        if found and found[0].stat().st_size >= min_bytes:
-            log = found[0]
-            break
-        time.sleep(0.02)
-    assert log is not None, proc.communicate()
-    time.sleep(rng.uniform(0.0, 0.3))
+    log = wait_for_log(proc, tmp_path / "logs", min_bytes, timeout=120)
+    time.sleep(rng.uniform(0.0, 0.3))  # kept on purpose: the random moment past the log is the stimulus
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and err.splitlines() == ["run stopped: interrupted (SIGINT)"], (out, err)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_calls import check_contract, invoke, one_error_line
+from cli_calls import check_contract, interpreter_start_s, invoke, logs_in, one_error_line, start
 from cli_calls import hilctl as program
 
 import hilctl.experiment
@@ -41,10 +41,6 @@ def frozen_clock(monkeypatch):
 
     monkeypatch.setattr(hilctl.experiment, "datetime", Frozen)
     return "20261213-214809"
-
-
-def logs_in(folder: Path) -> list[Path]:
-    return sorted(folder.glob("*.mcap"))
 
 
 def noise(k, n_fields):
@@ -236,12 +232,6 @@ def test_a_ctrl_c_while_the_log_is_created_leaves_a_whole_log(tmp_path, monkeypa
     assert [(e["kind"], e["reason"]) for e in log.events] == [("stop", "interrupted (SIGINT) before the run started")]
 
 
-def interpreter_start_s() -> float:
-    started = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "pass"], check=True)
-    return time.perf_counter() - started
-
-
 def test_importing_hilctl_from_another_program_leaves_its_ctrl_c_alone():
     """Only the program itself (`hilctl`, `python -m hilctl`) takes Ctrl-C over while it starts; another
     `python -m` program that imports hilctl (pytest, a user's tool) keeps Python's KeyboardInterrupt."""
@@ -259,9 +249,8 @@ def test_a_ctrl_c_in_the_first_tenths_of_a_second_exits_130_with_one_line(tmp_pa
     is before any hilctl code runs (measured here, so a slow machine shifts them)."""
     base = interpreter_start_s()
     for delay in (0.02, 0.1, 0.25):
-        proc = subprocess.Popen([str(Path(sys.executable).with_name("hilctl")), *FAST], cwd=tmp_path,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        time.sleep(base * 1.5 + delay)
+        proc = start(*FAST, cwd=tmp_path)
+        time.sleep(base * 1.5 + delay)  # kept on purpose: the moment of the Ctrl-C is the stimulus under test
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=60)
         lines = err.splitlines()
@@ -332,6 +321,8 @@ def test_hostile_profile_files_are_one_line_errors(tmp_path, name, content, expe
     started = time.perf_counter()
     call = invoke("run", "-p", name, "--duration", "0.02", cwd=tmp_path)
     line = one_error_line(call, name, expected)
+    # A wall-clock bound kept on purpose: what is bounded is work done (expanding a bomb, reading 42 MB), which
+    # no readiness signal or injected clock stands for; 60 s is generous, the fault took minutes.
     assert len(line) < 400 and time.perf_counter() - started < 60  # not the minutes a bomb or 42 MB took
 
 
@@ -590,6 +581,7 @@ def test_a_huge_grid_is_refused_and_a_sweep_estimates_its_time(tmp_path):
     started = time.perf_counter()
     call = invoke("sweep", "--grid", f"plant.uncertainty.mass_scale={values}", cwd=tmp_path)
     one_error_line(call, "10,000 points, over the limit of 2,000 (--max-points)")
+    # A wall-clock bound kept on purpose, generous (see test_hostile_profile_files_are_one_line_errors): work done.
     assert time.perf_counter() - started < 60  # refused before 10,000 profiles are built (minutes)
     call = invoke("sweep", "-p", "sim", "--seeds", "2", "--duration", "0.02", "--no-logs", "-j", "1", "--out", "s",
                   cwd=tmp_path)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_calls import ENV, HILCTL, Call, check_contract, hilctl, one_error_line, start
+from cli_calls import Call, check_contract, hilctl, one_error_line, start
 from foxglove_ws import free_port, open_session
 from mcap.reader import make_reader
 from test_clock import FakeTime
@@ -218,10 +218,8 @@ def test_a_port_in_use_is_one_line_and_no_run(tmp_path):
     assert not list((tmp_path / "logs").glob("*.mcap"))
 
 
-def test_run_help_documents_the_live_options():
-    import subprocess
-
-    out = subprocess.run([str(HILCTL), "run", "--help"], env=ENV, capture_output=True, text=True).stdout
+def test_run_help_documents_the_live_options(tmp_path):
+    out = hilctl("run", "--help", cwd=tmp_path).out
     for option in ("--live", "--live-rate", "--live-wait", "--no-pace"):
         assert option in out
 

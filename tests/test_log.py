@@ -4,11 +4,11 @@ its intact chunks, counted from the chunk index."""
 
 import json
 import os
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import wait_until
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 from mcap.writer import Writer
@@ -240,9 +240,7 @@ def test_disk_full_never_raises_on_the_control_thread():
     row = np.ones((len(log.fields), N_JOINTS))
     for k in range(2000):  # several chunks, so writes reach the device before close
         log.write_cycle(k, k * DT, row)
-    deadline = time.monotonic() + 10
-    while log.failed is None and time.monotonic() < deadline:
-        time.sleep(0.01)
+    wait_until(lambda: log.failed is not None, what="the writer thread's failure")  # it writes in the background
     assert isinstance(log.failed, OSError)
     log.write_cycle(2000, 2.0, row)
     log.event(2.0, "info", "still alive")

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 import pytest
-from cli_calls import ENV, HILCTL, check_contract, invoke
+from cli_calls import ENV, HILCTL, check_contract, invoke, start, wait_for_log
 from hilctl_drivers import damiao
 
 from hilctl.driver import WATCHDOG_PERIODS, MotorConfigMismatch
@@ -232,17 +232,10 @@ def test_a_sigkilled_host_leaves_every_motor_to_its_own_watchdog(tmp_path, profi
     try:
         sets = ["rate_hz=50", "bus.reply_timeout_s=null", "safety.max_stale_cycles=25", "driver.params.watchdog_s=0.2",
                 f"bus.port={emulator.port}", f"log.dir={tmp_path}"]
-        run = subprocess.Popen([str(HILCTL), "run", "-p", profile, "--interface", "socketcand", "--yes",
-                                "--duration", "60", *[a for s in sets for a in ("--set", s)]],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+        run = start("run", "-p", profile, "--interface", "socketcand", "--yes", "--duration", "60",
+                    *[a for s in sets for a in ("--set", s)], cwd=tmp_path)
         emulator.wait_for(r"joint \d: enabled", 6)
-        deadline = time.monotonic() + 300
-        while time.monotonic() < deadline and run.poll() is None:  # the loop runs: its log holds cycles
-            logs = list(tmp_path.glob("*.mcap"))
-            if logs and logs[0].stat().st_size > 20_000:
-                break
-            time.sleep(0.05)
-        assert run.poll() is None, run.communicate()
+        wait_for_log(run, tmp_path, min_bytes=20_000)  # the loop runs: its log holds cycles
         before_kill = len(re.findall(WATCHDOG_LINE, emulator.output))
         run.send_signal(signal.SIGKILL)
         run.communicate(timeout=60)

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from hilctl.controllers import PRESETS
 from hilctl.errors import ProfileError
 from hilctl.experiment import Experiment
 from hilctl.profile import Profile, load_profile, shipped_profiles
+from hilctl.registry import CONTROLLERS
 
 PAPER_CONTROLLERS = ["nftsmc", "e-nftsmc", "e-e-nftsmc"]
 
@@ -92,12 +92,12 @@ def test_paper_keeps_sim_gains():
 def test_observer_auto_resolves_per_preset(controller, observer):
     p = load_profile("paper").profile
     assert p.observer.kind == "auto"
-    assert p.observer_for(controller) == observer == PRESETS[controller].observer
+    assert p.observer_for(controller) == observer == CONTROLLERS[controller].observer
 
 
 def test_observer_explicit_kind_wins_over_the_preset():
     p = load_profile("paper", ["observer.kind=kf-eso"]).profile
-    assert [p.observer_for(c) for c in PRESETS] == ["kf-eso"] * len(PRESETS)
+    assert [p.observer_for(c) for c in CONTROLLERS] == ["kf-eso"] * len(CONTROLLERS)
 
 
 def test_empty_profile_is_all_defaults(tmp_path):
@@ -192,20 +192,26 @@ def test_malformed_yaml_unclosed_list(tmp_path):
     assert "malformed YAML" in msg
 
 
-def test_unknown_top_level_key(tmp_path):
-    path = write(tmp_path, "p.yaml", "seed: 1\nbogus_key: 1\n")
+# A file with one mistake: the message names the file and says what is wrong, and where in the file.
+# (The file's own name matters where it extends itself.)
+@pytest.mark.parametrize("name, text, parts", [
+    pytest.param("p.yaml", "seed: 1\nbogus_key: 1\n", ["bogus_key", "unknown key"], id="unknown-top-level-key"),
+    pytest.param("p.yaml", "controller:\n  reaching:\n    gain_rat: 5\n",
+                 ["controller.reaching.gain_rat", "unknown key"], id="unknown-nested-key"),
+    pytest.param("p.yaml", "rate_hz: fast\n", ["rate_hz", "'fast'", "number"], id="wrong-type"),
+    pytest.param("p.yaml", "controller: 5\n", ["controller", "5"], id="section-given-a-scalar"),
+    pytest.param("p.yaml", "controllers: [nftsmc, 42]\n", ["controllers[1]", "42"], id="list-element-of-wrong-type"),
+    pytest.param("list.yaml", "- seed: 1\n- rate_hz: 2\n", ["mapping", "list"], id="profile-that-is-a-list"),
+    pytest.param("scalar.yaml", "just text\n", ["mapping"], id="profile-that-is-a-scalar"),
+    pytest.param("self.yaml", "extends: self\n", ["extends = 'self'", "loop"], id="extends-itself"),
+    pytest.param("p.yaml", "extends: 3\n", ["extends = 3"], id="extends-not-a-name"),
+])
+def test_a_mistake_in_a_file_is_named_with_the_file(tmp_path, name, text, parts):
+    path = write(tmp_path, name, text)
     msg = profile_error(str(path))
     assert str(path) in msg
-    assert "bogus_key" in msg
-    assert "unknown key" in msg
-
-
-def test_unknown_nested_key(tmp_path):
-    path = write(tmp_path, "p.yaml", "controller:\n  reaching:\n    gain_rat: 5\n")
-    msg = profile_error(str(path))
-    assert str(path) in msg
-    assert "controller.reaching.gain_rat" in msg
-    assert "unknown key" in msg
+    for part in parts:
+        assert part in msg, (part, msg)
 
 
 def test_unknown_key_in_extended_profile_is_reported(tmp_path):
@@ -213,21 +219,6 @@ def test_unknown_key_in_extended_profile_is_reported(tmp_path):
     child = write(tmp_path, "child.yaml", "extends: base\n")
     msg = profile_error(str(child))
     assert "bogus_key" in msg and "unknown key" in msg
-
-
-def test_wrong_type(tmp_path):
-    path = write(tmp_path, "p.yaml", "rate_hz: fast\n")
-    msg = profile_error(str(path))
-    assert str(path) in msg
-    assert "rate_hz" in msg
-    assert "'fast'" in msg
-    assert "number" in msg
-
-
-def test_wrong_type_section_given_a_scalar(tmp_path):
-    path = write(tmp_path, "p.yaml", "controller: 5\n")
-    msg = profile_error(str(path))
-    assert str(path) in msg and "controller" in msg and "5" in msg
 
 
 @pytest.mark.parametrize("text, key, value", [
@@ -256,21 +247,6 @@ def test_surface_rule_r1_gt_r2_gt_1(tmp_path, surface):
     assert f"r1={float(r1)}" in msg and f"r2={float(r2)}" in msg
 
 
-def test_surface_rule_via_set_names_the_set():
-    msg = profile_error("sim", ["controller.surface.r1=1.2"])
-    assert "--set controller.surface.r1=1.2" in msg
-    assert "controller.surface" in msg
-    assert "r1 > r2 > 1" in msg
-
-
-def test_list_element_of_wrong_type(tmp_path):
-    path = write(tmp_path, "p.yaml", "controllers: [nftsmc, 42]\n")
-    msg = profile_error(str(path))
-    assert str(path) in msg
-    assert "controllers[1]" in msg
-    assert "42" in msg
-
-
 def test_per_joint_list_element_of_wrong_type(tmp_path):
     path = write(tmp_path, "p.yaml", "plant:\n  friction:\n    viscous: [0.1, abc, 0.3, 0.1, 0.1, 0.1]\n")
     msg = profile_error(str(path))
@@ -280,29 +256,21 @@ def test_per_joint_list_element_of_wrong_type(tmp_path):
     assert "'abc'" in msg
 
 
-def test_set_unknown_key():
-    msg = profile_error("sim", ["nope=1"])
-    assert "--set nope=1" in msg
-    assert "unknown key" in msg
-
-
-def test_set_unknown_nested_key():
-    msg = profile_error("sim", ["observer.kalman.omega=30"])
-    assert "--set observer.kalman.omega=30" in msg
-    assert "unknown key" in msg
-
-
-def test_set_unknown_section():
-    msg = profile_error("sim", ["nope.deep=1"])
-    assert "--set nope.deep=1" in msg
-    assert "nope" in msg and "unknown key" in msg
-
-
-def test_set_through_a_scalar():
-    msg = profile_error("sim", ["rate_hz.x=1"])
-    assert "--set rate_hz.x=1" in msg
-    assert "rate_hz" in msg
-    assert "not a section" in msg
+# A --set with one mistake: the message quotes the --set and says what is wrong.
+@pytest.mark.parametrize("setting, parts", [
+    pytest.param("nope=1", ["unknown key"], id="unknown-key"),
+    pytest.param("observer.kalman.omega=30", ["unknown key"], id="unknown-nested-key"),
+    pytest.param("nope.deep=1", ["nope", "unknown key"], id="unknown-section"),
+    pytest.param("rate_hz.x=1", ["rate_hz", "not a section"], id="through-a-scalar"),
+    pytest.param("controller.reaching.eta=1.5", ["less than 1"], id="out-of-range"),
+    pytest.param("seed=abc", ["integer"], id="wrong-type"),
+    pytest.param("controller.surface.r1=1.2", ["controller.surface", "r1 > r2 > 1"], id="surface-rule"),
+])
+def test_a_mistake_in_a_set_is_named_with_the_set(setting, parts):
+    msg = profile_error("sim", [setting])
+    assert f"--set {setting}" in msg
+    for part in parts:
+        assert part in msg, (part, msg)
 
 
 @pytest.mark.parametrize("text", ["rate_hz", "=5", ""])
@@ -310,18 +278,6 @@ def test_set_without_key_value(text):
     msg = profile_error("sim", [text])
     assert f"--set {text!r}" in msg
     assert "KEY=VALUE" in msg
-
-
-def test_set_out_of_range_names_the_set():
-    msg = profile_error("sim", ["controller.reaching.eta=1.5"])
-    assert "--set controller.reaching.eta=1.5" in msg
-    assert "less than 1" in msg
-
-
-def test_set_wrong_type_names_the_set():
-    msg = profile_error("sim", ["seed=abc"])
-    assert "--set seed=abc" in msg
-    assert "integer" in msg
 
 
 def test_option_out_of_range_names_the_option():
@@ -336,7 +292,7 @@ def test_unknown_controller_in_file(tmp_path):
     assert str(path) in msg
     assert "controllers[1]" in msg
     assert "'nope'" in msg
-    assert all(name in msg for name in PRESETS)
+    assert all(name in msg for name in CONTROLLERS)
 
 
 def test_unknown_controller_via_set_and_option():
@@ -345,7 +301,7 @@ def test_unknown_controller_via_set_and_option():
     assert "e-e-nftsmc" in msg
     msg = profile_error("sim", [], {"controllers": ("--controller nope", ["nope"])})
     assert msg.startswith("--controller nope:")
-    assert all(name in msg for name in PRESETS)
+    assert all(name in msg for name in CONTROLLERS)
 
 
 def test_missing_profile_file(tmp_path):
@@ -361,20 +317,6 @@ def test_unknown_profile_name_lists_known_ones():
     assert "sim" in msg and "paper" in msg
 
 
-def test_profile_that_is_a_list(tmp_path):
-    path = write(tmp_path, "list.yaml", "- seed: 1\n- rate_hz: 2\n")
-    msg = profile_error(str(path))
-    assert str(path) in msg
-    assert "mapping" in msg
-    assert "list" in msg
-
-
-def test_profile_that_is_a_scalar(tmp_path):
-    path = write(tmp_path, "scalar.yaml", "just text\n")
-    msg = profile_error(str(path))
-    assert str(path) in msg and "mapping" in msg
-
-
 def test_extends_loop_between_two_files(tmp_path):
     a = write(tmp_path, "a.yaml", "extends: b\nseed: 1\n")
     b = write(tmp_path, "b.yaml", "extends: a\nseed: 2\n")
@@ -383,18 +325,6 @@ def test_extends_loop_between_two_files(tmp_path):
     assert "extends" in msg
     assert "'a'" in msg or "'b'" in msg
     assert "loop" in msg
-
-
-def test_extends_itself(tmp_path):
-    path = write(tmp_path, "self.yaml", "extends: self\n")
-    msg = profile_error(str(path))
-    assert str(path) in msg and "extends = 'self'" in msg and "loop" in msg
-
-
-def test_extends_not_a_name(tmp_path):
-    path = write(tmp_path, "p.yaml", "extends: 3\n")
-    msg = profile_error(str(path))
-    assert str(path) in msg and "extends = 3" in msg
 
 
 def test_extends_unknown_profile(tmp_path):
@@ -439,7 +369,7 @@ def test_experiment_builds_from_the_shipped_profiles():
         for controller in lp.profile.controllers:
             exp = Experiment(lp, controller)
             assert exp.n_cycles == 10
-            assert exp.observer_kind == PRESETS[controller].observer
+            assert exp.observer_kind == CONTROLLERS[controller].observer
 
 
 def test_every_observer_a_profile_may_name_is_built_and_no_other():
@@ -457,3 +387,43 @@ def test_every_observer_a_profile_may_name_is_built_and_no_other():
     assert {kind: o.name for kind, o in built.items()} == {kind: kind for kind in OBSERVERS}
     with pytest.raises(ProfileError, match="observer 'nope': unknown; expected one of none, eso, ekf-eso, kf-eso"):
         make_observer("nope", lp.profile, robot, 1e-3)
+
+
+def test_every_strategy_a_profile_may_name_is_built_and_no_other():
+    """Each strategy of the registry is built as the controller it names, its observer is one a profile may
+    name, and an unknown name is an error, never another strategy's controller."""
+    from hilctl.builders import OBSERVERS, load_robot, make_controller
+    from hilctl.controllers import ClassicReaching, ComputedTorquePD, ImprovedReaching
+
+    lp = load_profile("sim")
+    robot = load_robot(lp)
+    built = {name: make_controller(name, lp, robot) for name in CONTROLLERS}
+    assert {name: c.name for name, c in built.items()} == {name: name for name in CONTROLLERS}
+    assert {s.observer for s in CONTROLLERS.values()} <= set(OBSERVERS)
+    assert isinstance(built["ctc-pd"], ComputedTorquePD)
+    assert isinstance(built["nftsmc"].reaching, ClassicReaching)
+    assert all(isinstance(built[name].reaching, ImprovedReaching) for name in ("e-nftsmc", "e-e-nftsmc"))
+    with pytest.raises(ProfileError, match="controller 'nope': unknown; expected one of nftsmc, e-nftsmc, "
+                                           "e-e-nftsmc, ctc-pd"):
+        make_controller("nope", lp, robot)
+
+
+def test_an_unknown_plant_kind_is_a_profile_error_never_a_simulation(tmp_path):
+    """plant.kind takes its names from the registry of plant kinds, in a file and on --set; a kind the
+    registry does not have (a profile that got past validation) is refused before a run is built."""
+    import typing
+
+    from hilctl.plants import PLANT_KINDS, plant_kind
+
+    kinds = typing.get_args(Profile.model_fields["plant"].annotation.model_fields["kind"].annotation)
+    assert set(kinds) == set(PLANT_KINDS) == {"sim", "can"}
+    path = write(tmp_path, "hil.yaml", "plant:\n  kind: hil\n")
+    assert profile_error(str(path)) == f"{path}: plant.kind = 'hil': Input should be 'sim' or 'can'"
+    assert profile_error("sim", ["plant.kind=hil"]) == "--set plant.kind=hil: Input should be 'sim' or 'can'"
+    lp = load_profile("sim", ["duration_s=0.01"])
+    unknown = lp.model_copy(update={"profile": lp.profile.model_copy(
+        update={"plant": lp.profile.plant.model_copy(update={"kind": "hil"})})})
+    with pytest.raises(ProfileError, match=r"plant\.kind: unknown plant kind 'hil'; expected one of sim, can"):
+        plant_kind(unknown)
+    with pytest.raises(ProfileError, match="unknown plant kind 'hil'"):
+        Experiment(unknown, "e-e-nftsmc")

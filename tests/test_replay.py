@@ -134,8 +134,10 @@ def test_replay_of_a_missing_or_foreign_file_is_one_line(tmp_path):
     (tmp_path / "text.mcap").write_text("not a log")
     one_error_line(invoke("replay", str(tmp_path / "text.mcap"), cwd=tmp_path), "text.mcap")
     log = recorded(tmp_path, "sim", "none", duration=0.05)
-    one_error_line(invoke("replay", str(log.path), "--observer", "kalman", cwd=tmp_path), "--observer kalman")
-    one_error_line(invoke("replay", str(log.path), "--controller", "pid", cwd=tmp_path), "--controller pid")
+    one_error_line(invoke("replay", str(log.path), "--observer", "kalman", cwd=tmp_path), "'--observer'",
+                   "'kalman' is not one of 'auto', 'none', 'eso', 'ekf-eso', 'kf-eso'")
+    one_error_line(invoke("replay", str(log.path), "--controller", "pid", cwd=tmp_path), "'--controller'",
+                   "'pid' is not one of 'nftsmc'")
 
 
 def test_a_replay_sweep_tunes_an_observer_on_one_recording_and_resumes(tmp_path):

@@ -4,12 +4,11 @@ commands on real runs, a log cut short, and damaged input."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_calls import hilctl
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
@@ -28,14 +27,6 @@ from hilctl.report import (
     time_at_limit,
     total_variation_per_s,
 )
-
-HILCTL = Path(sys.executable).with_name("hilctl")
-
-
-def hilctl(*args, cwd=None):
-    return subprocess.run([str(HILCTL), *map(str, args)], capture_output=True, text=True, cwd=cwd,
-                          env={"COLUMNS": "160", "PATH": "/usr/bin:/bin"})
-
 
 # --- metrics on synthetic signals ------------------------------------------------------------------
 
@@ -136,27 +127,27 @@ def test_compare_gives_each_runs_improvement_over_the_baseline():
 def paper_runs(tmp_path_factory):
     """The paper profile's three strategies, 2.5 s each, through `hilctl run` (which ends with compare)."""
     folder = tmp_path_factory.mktemp("paper")
-    proc = hilctl("run", "--profile", "paper", "--duration", "2.5", "--set", f"log.dir={folder}", cwd=folder)
-    assert proc.returncode == 0, proc.stderr
+    call = hilctl("run", "--profile", "paper", "--duration", "2.5", "--set", f"log.dir={folder}", cwd=folder)
+    assert call.code == 0, call.err
     logs = {p.stem.rsplit("-paper-", 1)[1]: p for p in folder.glob("*.mcap")}
     assert set(logs) == {"nftsmc", "e-nftsmc", "e-e-nftsmc"}
-    return proc, logs, folder
+    return call, logs, folder
 
 
 def test_a_multi_strategy_run_ends_with_the_comparison(paper_runs):
-    proc, logs, folder = paper_runs
-    assert "comparison" in proc.stdout and "baseline: nftsmc" in proc.stdout and "vs base" in proc.stdout
+    call, logs, folder = paper_runs
+    assert "comparison" in call.out and "baseline: nftsmc" in call.out and "vs base" in call.out
     (figures,) = folder.glob("*-compare")
-    assert str(figures.name) in proc.stdout
+    assert str(figures.name) in call.out
     assert {p.name for p in figures.glob("*.png")} >= {"tracking.png", "error.png", "torque.png"}
 
 
 def test_report_json_matches_the_run_and_an_independent_computation(paper_runs, tmp_path):
     _, logs, _ = paper_runs
     out = tmp_path / "r.json"
-    proc = hilctl("report", logs["e-e-nftsmc"], "--json", out)
-    assert proc.returncode == 0, proc.stderr
-    assert "tracking and torque" in proc.stdout and "observer estimation error" in proc.stdout
+    call = hilctl("report", logs["e-e-nftsmc"], "--json", out, cwd=tmp_path)
+    assert call.code == 0, call.err
+    assert "tracking and torque" in call.out and "observer estimation error" in call.out
     doc = json.loads(out.read_text())
     assert doc["error_reference"] == "q_true" and doc["cycles"] == 2500 and doc["complete"] is True
     assert doc["config"]["controller"] == "e-e-nftsmc" and doc["config"]["observer"] == "ekf-eso"
@@ -184,8 +175,9 @@ def test_compare_three_runs_with_a_named_baseline(paper_runs, tmp_path):
     _, logs, _ = paper_runs
     out, figures = tmp_path / "c.json", tmp_path / "figs"
     order = ["nftsmc", "e-nftsmc", "e-e-nftsmc"]
-    proc = hilctl("compare", *(logs[k] for k in order), "--baseline", "e-nftsmc", "--json", out, "--plot", figures)
-    assert proc.returncode == 0, proc.stderr
+    call = hilctl("compare", *(logs[k] for k in order), "--baseline", "e-nftsmc", "--json", out, "--plot", figures,
+                  cwd=tmp_path)
+    assert call.code == 0, call.err
     doc = json.loads(out.read_text())
     assert doc["baseline"] == "e-nftsmc" and [r["label"] for r in doc["runs"]] == order
     assert set(doc["improvement_pct"]) == {"nftsmc", "e-e-nftsmc"}
@@ -195,19 +187,19 @@ def test_compare_three_runs_with_a_named_baseline(paper_runs, tmp_path):
             base, run = np.array(metrics["e-nftsmc"][m]), np.array(metrics[label][m])
             np.testing.assert_allclose(doc["improvement_pct"][label][m], (base - run) / base * 100)
     assert {p.name for p in figures.glob("*.png")} >= {"tracking.png", "error.png", "torque.png", "error_bars.png"}
-    assert str(figures) in proc.stdout
+    assert str(figures) in call.out
 
 
-def test_compare_rejects_an_unknown_baseline(paper_runs):
+def test_compare_rejects_an_unknown_baseline(paper_runs, tmp_path):
     _, logs, _ = paper_runs
-    proc = hilctl("compare", logs["nftsmc"], logs["e-nftsmc"], "--baseline", "nope")
-    assert proc.returncode == 2 and "--baseline nope" in proc.stderr and "Traceback" not in proc.stderr
+    call = hilctl("compare", logs["nftsmc"], logs["e-nftsmc"], "--baseline", "nope", cwd=tmp_path)
+    assert call.code == 2 and "--baseline nope" in call.err and "Traceback" not in call.err
 
 
 def test_report_writes_figures(paper_runs, tmp_path):
     _, logs, _ = paper_runs
-    proc = hilctl("report", logs["e-e-nftsmc"], "--plot", tmp_path / "figs")
-    assert proc.returncode == 0, proc.stderr
+    call = hilctl("report", logs["e-e-nftsmc"], "--plot", tmp_path / "figs", cwd=tmp_path)
+    assert call.code == 0, call.err
     names = {p.name for p in (tmp_path / "figs").glob("*.png")}
     assert names == {"tracking.png", "error.png", "torque.png", "disturbance.png", "error_bars.png"}
 
@@ -229,9 +221,9 @@ def test_a_log_cut_at_60_percent_is_reported_from_its_complete_chunks(paper_runs
         expected = sum(1 for _, ch, m in reader.iter_messages(topics=["/hil/cycle"]) if m.log_time <= last)
     assert 0 < expected < 2500
     out = tmp_path / "r.json"
-    proc = hilctl("report", torn, "--json", out)
-    assert proc.returncode == 0, proc.stderr
-    assert f"recovered {expected} cycles" in proc.stderr and "cut short" in proc.stderr
+    call = hilctl("report", torn, "--json", out, cwd=tmp_path)
+    assert call.code == 0, call.err
+    assert f"recovered {expected} cycles" in call.err and "cut short" in call.err
     doc = json.loads(out.read_text())
     assert doc["cycles"] == expected and doc["complete"] is False
 
@@ -256,8 +248,8 @@ def test_damaged_input_is_one_line_and_exit_code_2(tmp_path, case):
     elif case == "foreign-mcap":
         _mcap_without_hilctl_channels(path)
     for args in (["report", path], ["compare", path, path]):
-        proc = hilctl(*args)
-        assert proc.returncode == 2, (case, proc.stdout, proc.stderr)
-        lines = proc.stderr.strip().splitlines()
+        call = hilctl(*args, cwd=tmp_path)
+        assert call.code == 2, (case, call.out, call.err)
+        lines = call.err.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("hilctl: error:") and str(path) in lines[0]
-        assert "Traceback" not in proc.stderr
+        assert "Traceback" not in call.err

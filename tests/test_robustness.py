@@ -21,6 +21,7 @@ import mcap.reader
 import numpy as np
 import orjson
 import pytest
+from cli_calls import hilctl, sole_error_line, start, wait_for_log
 
 from hilctl.errors import RunLogFailed
 from hilctl.experiment import Experiment
@@ -28,39 +29,11 @@ from hilctl.log_reader import read_log
 from hilctl.profile import load_profile
 from hilctl.safety import Shaper, Supervisor
 
-HILCTL = Path(sys.executable).with_name("hilctl")
 MIT_DISABLE = bytes.fromhex("fffffffffffffffd")
 N = 6
 CAN_PROFILES = ["canbus", "canbus-cia402"]
 STALE = r"no feedback from joint"
 MODELS = Path(__file__).parents[1] / "hilctl" / "models"
-
-
-def hilctl(*args: str, cwd: Path, **kwargs) -> subprocess.CompletedProcess:
-    env = {**os.environ, "COLUMNS": "250", "NO_COLOR": "1", "TERM": "dumb"}
-    return subprocess.run([str(HILCTL), *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=120,
-                          **kwargs)
-
-
-def start_hilctl(*args: str, cwd: Path) -> subprocess.Popen:
-    env = {**os.environ, "COLUMNS": "250", "NO_COLOR": "1", "TERM": "dumb"}
-    return subprocess.Popen([str(HILCTL), *args], cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-
-
-def wait_for_log(proc: subprocess.Popen, folder: Path, min_bytes: int = 1, timeout: float = 60) -> Path:
-    """The run's log once it has min_bytes on disk, the run still going."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            out, err = proc.communicate()
-            raise AssertionError(f"the run ended early, exit {proc.returncode}\n{out}\n{err}")
-        paths = list(folder.glob("*.mcap"))
-        if paths and paths[0].stat().st_size >= min_bytes:
-            return paths[0]
-        time.sleep(0.05)
-    proc.kill()
-    raise AssertionError(f"no log of {min_bytes} bytes in {folder} after {timeout} s")
 
 
 def frames(path: Path) -> list[dict]:
@@ -70,13 +43,6 @@ def frames(path: Path) -> list[dict]:
 
 def mit_disabled_ids(path: Path) -> set[int]:
     return {f["id"] for f in frames(path) if f["dir"] == "tx" and bytes.fromhex(f["data"]) == MIT_DISABLE}
-
-
-def one_error_line(proc: subprocess.CompletedProcess) -> str:
-    assert "Traceback" not in proc.stderr + proc.stdout, proc.stderr
-    lines = proc.stderr.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("hilctl: error: "), proc.stderr
-    return lines[0]
 
 
 # CAN runs here are in lockstep (hilctl.lockstep): the emulated arm answers inside the exchange on a stepped
@@ -108,7 +74,7 @@ def assert_stopped_safely(exp: Experiment, result, reason: str) -> None:
     faults = [e for e in log.events if e["kind"] == "fault"]
     stops = [e for e in log.events if e["kind"] == "stop"]
     assert len(faults) == 1 and re.search(reason, faults[0]["reason"]) and stops[0]["reason"] == faults[0]["reason"]
-    if exp.on_can:
+    if exp.plant_kind.on_bus:
         arm = exp.session.arm
         assert not any(arm.enabled(j) for j in range(N)), "a motor was left enabled"
         assert arm.watchdog_trips == 0, "the watchdog, not hilctl, disabled a motor"
@@ -176,9 +142,9 @@ def test_bad_input_is_one_line_exit_2_and_leaves_no_log(tmp_path, case):
     log_dir = tmp_path / "logs"
     if not any(a.startswith("log.dir=") for a in args):
         args += ["--set", f"log.dir={log_dir}"]
-    proc = hilctl("run", *args, "--duration", "0.05", cwd=tmp_path)
-    assert proc.returncode == 2, f"exit {proc.returncode}\n{proc.stdout}\n{proc.stderr}"
-    line = one_error_line(proc)
+    call = hilctl("run", *args, "--duration", "0.05", cwd=tmp_path)
+    assert call.code == 2, f"exit {call.code}\n{call.out}\n{call.err}"
+    line = sole_error_line(call)
     for text in expected:
         assert text.replace("TMP", str(tmp_path)) in line, (text, line)
     assert not log_dir.exists() and not list(tmp_path.rglob("*.mcap"))
@@ -186,11 +152,11 @@ def test_bad_input_is_one_line_exit_2_and_leaves_no_log(tmp_path, case):
 
 def test_a_joint_silent_before_torque_is_refused_by_the_preflight(tmp_path):
     """Joint 3 never answers: the preflight table shows it, torque is not enabled, no log is started."""
-    proc = hilctl("run", *CAN, "--set", "emulator.faults.silent={3: 0.0}", "--set", f"log.dir={tmp_path / 'logs'}",
+    call = hilctl("run", *CAN, "--set", "emulator.faults.silent={3: 0.0}", "--set", f"log.dir={tmp_path / 'logs'}",
                   cwd=tmp_path)
-    assert proc.returncode == 2
-    assert "preflight failed for elbow_joint: not enabling torque" in one_error_line(proc)
-    assert re.search(r"elbow\S*\s+│\s+no\b", proc.stdout), proc.stdout
+    assert call.code == 2
+    assert "preflight failed for elbow_joint: not enabling torque" in sole_error_line(call)
+    assert re.search(r"elbow\S*\s+│\s+no\b", call.out), call.out
     assert not list(tmp_path.rglob("*.mcap"))
 
 
@@ -206,16 +172,16 @@ def test_a_failed_bring_up_is_a_fault_in_the_log_and_its_report(tmp_path):
     assert [e["kind"] for e in log.events][:2] == ["fault", "stop"]
     assert "no answer to a register request (RID 10 CTRL_MODE) from joint 3 (ESC_ID 0x003)" in log.events[0]["reason"]
     assert not any(exp.session.arm.enabled(j) for j in range(N))
-    proc = hilctl("report", str(result.log_path), "--json", "-", cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr
-    report = json.loads(proc.stdout)
+    call = hilctl("report", str(result.log_path), "--json", "-", cwd=tmp_path)
+    assert call.code == 0, call.err
+    report = json.loads(call.out)
     assert report["cycles"] == 0 and "bring-up failed" in report["faults"][0]["reason"]
 
 
 def test_a_start_outside_the_joint_limits_is_a_fault(tmp_path):
-    proc = hilctl("run", "--set", "plant.q0=[7, 0, 0, 0, 0, 0]", "--set", f"log.dir={tmp_path}", cwd=tmp_path)
-    assert proc.returncode == 1 and "Traceback" not in proc.stderr
-    assert "joint 1 position 7.0000 rad outside its limits" in proc.stderr
+    call = hilctl("run", "--set", "plant.q0=[7, 0, 0, 0, 0, 0]", "--set", f"log.dir={tmp_path}", cwd=tmp_path)
+    assert call.code == 1 and "Traceback" not in call.err
+    assert "joint 1 position 7.0000 rad outside its limits" in call.err
     (path,) = tmp_path.glob("*.mcap")
     log = read_log(path)
     assert [e["kind"] for e in log.events] == ["start", "fault", "stop"]
@@ -353,13 +319,13 @@ def test_a_log_file_that_cannot_grow_stops_the_run_with_the_reason_on_screen(tmp
     def limit_file_size():
         resource.setrlimit(resource.RLIMIT_FSIZE, (400_000, 400_000))
 
-    proc = hilctl("run", "--duration", "5", "--set", f"log.dir={tmp_path}", cwd=tmp_path, preexec_fn=limit_file_size)
-    assert proc.returncode == 1, proc.stderr
-    line = one_error_line(proc)
+    call = hilctl("run", "--duration", "5", "--set", f"log.dir={tmp_path}", cwd=tmp_path, preexec_fn=limit_file_size)
+    assert call.code == 1, call.err
+    line = sole_error_line(call)
     assert "cannot write log" in line and "File too large" in line and "the run was stopped after" in line
     (path,) = tmp_path.glob("*.mcap")
     report = hilctl("report", str(path), "--json", str(tmp_path / "r.json"), cwd=tmp_path)
-    assert report.returncode == 0 and "cut short" in report.stderr
+    assert report.code == 0 and "cut short" in report.err
     recovered = json.loads((tmp_path / "r.json").read_text())["cycles"]
     assert 0 < recovered < int(re.search(r"stopped after (\d+) cycles", line)[1])
 
@@ -398,9 +364,8 @@ def test_consecutive_missed_deadlines_stop_the_run_safely(tmp_path):
 def test_sigterm_or_sighup_mid_can_run_disables_the_motors_and_closes_the_log(tmp_path, sig):
     """SIGTERM (a service manager, `kill`) and SIGHUP (a closed terminal, a dropped ssh session) end a CAN run
     like Ctrl-C: exit 130 within a few seconds, every motor disabled, the log complete with the reason."""
-    proc = start_hilctl("run", *CAN_RUN, "--duration", "30", "--set", f"log.dir={tmp_path}", cwd=tmp_path)
-    path = wait_for_log(proc, tmp_path)
-    time.sleep(1.5)  # well inside the loop
+    proc = start("run", *CAN_RUN, "--duration", "30", "--set", f"log.dir={tmp_path}", cwd=tmp_path)
+    path = wait_for_log(proc, tmp_path, min_bytes=20_000)  # a chunk of cycles on disk: well inside the loop
     proc.send_signal(sig)
     try:
         _, err = proc.communicate(timeout=5)
@@ -420,7 +385,7 @@ def test_after_sigkill_report_recovers_the_log(tmp_path, profile):
     """SIGKILL cannot be caught: the log is left without its summary. `hilctl report` reads every complete
     chunk, warns that the file was cut short and says how many cycles it recovered."""
     extra = CAN_RUN if profile == "canbus" else []
-    proc = start_hilctl("run", *extra, "--duration", "60", "--set", f"log.dir={tmp_path}", cwd=tmp_path)
+    proc = start("run", *extra, "--duration", "60", "--set", f"log.dir={tmp_path}", cwd=tmp_path)
     try:
         path = wait_for_log(proc, tmp_path, min_bytes=150_000)  # a few chunks on disk
     finally:
@@ -428,9 +393,9 @@ def test_after_sigkill_report_recovers_the_log(tmp_path, profile):
         proc.communicate(timeout=10)
     assert proc.returncode == -signal.SIGKILL
     report = hilctl("report", str(path), "--json", str(tmp_path / "r.json"), cwd=tmp_path)
-    assert report.returncode == 0, report.stderr
+    assert report.code == 0, report.err
     recovered = json.loads((tmp_path / "r.json").read_text())
-    assert f"was cut short; recovered {recovered['cycles']} cycles" in report.stderr
+    assert f"was cut short; recovered {recovered['cycles']} cycles" in report.err
     assert recovered["complete"] is False and recovered["cycles"] > 0
     log = read_log(path)
     # (info events may come first: what real-time tuning could not do, e.g. SCHED_FIFO without privileges)
@@ -445,7 +410,10 @@ def test_a_ctrl_c_during_the_stop_sequence_waits_until_the_motors_are_disabled(t
 
     def shut_down(transport):
         os.kill(os.getpid(), signal.SIGINT)
-        time.sleep(0.05)  # a Python-level handler would have run by now if the signal were not held
+        # A fixed sleep kept on purpose: not a wait for a condition but a window in which a Python-level
+        # handler, were the signal not held, would run (and raise) before the motors are shut down. There is
+        # nothing to poll for: what is tested is that nothing happens here.
+        time.sleep(0.05)
         real(transport)
         done.append(True)
 

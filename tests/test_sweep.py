@@ -8,19 +8,21 @@ Points are short (0.1 s simulated, transient 0.05 s) and every folder is under t
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
 import shutil
 import signal
 import subprocess
-import sys
-import time
 from pathlib import Path
 
+import cli_calls
 import numpy as np
 import pytest
 import yaml
+from cli_calls import ok, sole_error_line, start
+from conftest import wait_until
 
 from hilctl.errors import ProfileError
 from hilctl.experiment import Experiment
@@ -31,7 +33,6 @@ from hilctl.sweep import MemoryLog
 from hilctl.sweep_plan import plan
 from hilctl.sweep_spec import SweepSpec, parse_distribution, parse_grid, parse_seeds, spec_from
 
-HILCTL = Path(sys.executable).with_name("hilctl")
 SHORT = ["--duration", "0.1", "--set", "transient_s=0.05"]
 # 2 strategies × 2 gains × 2 tracking-error limits × 2 seeds; the 5 mrad limit stops every run early.
 BASE = ["-p", "paper", "-c", "nftsmc", "-c", "e-nftsmc", "--grid", "controller.reaching.k=5,10",
@@ -40,16 +41,26 @@ N_BASE = 16
 ALL_METRICS = (*METRICS, *OBSERVER_METRICS)
 
 
-def hilctl(*args, cwd: Path, timeout: float = 180) -> subprocess.CompletedProcess:
-    env = {**os.environ, "COLUMNS": "200", "NO_COLOR": "1", "TERM": "dumb"}
-    return subprocess.run([str(HILCTL), *map(str, args)], cwd=cwd, env=env, capture_output=True, text=True,
-                          timeout=timeout)
+def hilctl(*args, cwd: Path) -> cli_calls.Call:
+    """cli_calls.hilctl, with the longer deadline a sweep may need."""
+    return cli_calls.hilctl(*args, cwd=cwd, timeout=180)
 
 
-def ok(proc: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
-    assert proc.returncode == 0, f"exit {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
-    assert "Traceback" not in proc.stderr
-    return proc
+@contextlib.contextmanager
+def killed_on_failure(proc):
+    """A sweep started in a session of its own: it and its workers are killed should the block fail."""
+    try:
+        yield
+    except BaseException:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise
+
+
+def rows_written(results: Path) -> int:
+    """Lines in a sweep's results.csv, its header included (0 before it exists)."""
+    return len(results.read_text(encoding="utf-8").splitlines()) if results.exists() else 0
 
 
 def table(folder: Path) -> list[dict[str, str]]:
@@ -285,9 +296,9 @@ def test_the_dask_backend_runs_on_an_existing_scheduler(base, tmp_path):
     from distributed import LocalCluster
 
     with LocalCluster(n_workers=1, processes=False, protocol="tcp", dashboard_address=None) as cluster:
-        proc = ok(hilctl("sweep", *BASE, "--no-logs", "--backend", "dask", "--address", cluster.scheduler_address,
+        call = ok(hilctl("sweep", *BASE, "--no-logs", "--backend", "dask", "--address", cluster.scheduler_address,
                          "--out", "remote", cwd=tmp_path))
-    assert f"Dask scheduler at {cluster.scheduler_address}" in proc.stdout
+    assert f"Dask scheduler at {cluster.scheduler_address}" in call.out
     assert (tmp_path / "remote" / "results.csv").read_bytes() == (base / "results.csv").read_bytes()
     workers = {line.rsplit(",", 1)[1] for line in (tmp_path / "remote" / "timing.csv").read_text().splitlines()[1:]}
     assert workers == {f"{os.uname().nodename}:{os.getpid()}"}  # every point ran in this process's worker
@@ -300,13 +311,13 @@ def test_running_the_same_sweep_again_runs_only_what_is_missing(base, tmp_path):
     lines = (folder / "results.csv").read_text(encoding="utf-8").splitlines(keepends=True)
     (folder / "results.csv").write_text("".join(lines[:6]) + lines[6][:40], encoding="utf-8")
     before = timing_rows(folder)
-    proc = ok(hilctl("sweep", *BASE, "--out", folder, cwd=tmp_path))
-    assert f"{N_BASE} points, 5 already finished" in proc.stdout
+    call = ok(hilctl("sweep", *BASE, "--out", folder, cwd=tmp_path))
+    assert f"{N_BASE} points, 5 already finished" in call.out
     assert timing_rows(folder) == before + N_BASE - 5
     assert (folder / "results.csv").read_bytes() == (base / "results.csv").read_bytes()
     # Again: nothing left to run.
-    proc = ok(hilctl("sweep", *BASE, "--out", folder, cwd=tmp_path))
-    assert f"{N_BASE} already finished" in proc.stdout and timing_rows(folder) == before + N_BASE - 5
+    call = ok(hilctl("sweep", *BASE, "--out", folder, cwd=tmp_path))
+    assert f"{N_BASE} already finished" in call.out and timing_rows(folder) == before + N_BASE - 5
 
 
 def test_an_interrupted_sweep_keeps_its_finished_points_and_resumes(tmp_path):
@@ -314,14 +325,11 @@ def test_an_interrupted_sweep_keeps_its_finished_points_and_resumes(tmp_path):
     interrupted points' logs closed with the reason; the same command finishes the sweep, and the table
     is the one an uninterrupted sweep gives."""
     args = ["sweep", "-p", "sim", "--seeds", "8", "--duration", "0.4", "--set", "transient_s=0.1", "-j", "2"]
-    env = {**os.environ, "COLUMNS": "200", "NO_COLOR": "1", "TERM": "dumb"}
-    proc = subprocess.Popen([str(HILCTL), *args, "--out", "sweep"], cwd=tmp_path, env=env, start_new_session=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start(*args, "--out", "sweep", cwd=tmp_path, start_new_session=True)
     results = tmp_path / "sweep" / "results.csv"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None and not (
-            results.exists() and len(results.read_text(encoding="utf-8").splitlines()) >= 3):
-        time.sleep(0.02)
+    # Two rows written (or the sweep over, which the assertions below then report)
+    with killed_on_failure(proc):
+        wait_until(lambda: proc.poll() is not None or rows_written(results) >= 3, 120, what="two rows in the table")
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
@@ -333,8 +341,8 @@ def test_an_interrupted_sweep_keeps_its_finished_points_and_resumes(tmp_path):
         stop = [e for e in data.events if e["kind"] == "stop"]
         assert data.complete and len(stop) == 1
         assert stop[0]["reason"] == "completed" or "interrupted" in stop[0]["reason"]
-    proc = ok(hilctl(*args, "--out", "sweep", cwd=tmp_path))
-    assert f"8 points, {len(kept)} already finished" in proc.stdout
+    call = ok(hilctl(*args, "--out", "sweep", cwd=tmp_path))
+    assert f"8 points, {len(kept)} already finished" in call.out
     ok(hilctl(*args, "--no-logs", "--out", "straight", cwd=tmp_path))
     assert results.read_bytes() == (tmp_path / "straight" / "results.csv").read_bytes()
 
@@ -343,36 +351,37 @@ def test_a_killed_sweep_leaves_no_workers_behind_and_resumes(tmp_path):
     """SIGKILL to the sweep's own process: its workers end by themselves, the rows written stay, and the
     same command runs the rest."""
     args = ["sweep", "-p", "sim", "--seeds", "12", "--duration", "0.4", "--no-logs", "-j", "2", "--out", "sweep"]
-    proc = subprocess.Popen([str(HILCTL), *args], cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+    proc = start(*args, cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     results = tmp_path / "sweep" / "results.csv"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None and not (
-            results.exists() and len(results.read_text(encoding="utf-8").splitlines()) >= 2):
-        time.sleep(0.02)
+    # One row written (or the sweep over, which the assertions below then report)
+    with killed_on_failure(proc):
+        wait_until(lambda: proc.poll() is not None or rows_written(results) >= 2, 120, what="a row in the table")
     proc.kill()
     proc.wait(timeout=30)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:  # the workers are in the sweep's process group until they end
+
+    def workers_gone() -> bool:  # the workers are in the sweep's process group until they end
         try:
             os.killpg(proc.pid, 0)
         except ProcessLookupError:
-            break
-        time.sleep(0.1)
-    else:
+            return True
+        return False
+
+    try:
+        wait_until(workers_gone, 60, interval=0.1)
+    except AssertionError:
         os.killpg(proc.pid, signal.SIGKILL)
         pytest.fail("the workers of a killed sweep are still running after 60 s")
     kept = len(table(tmp_path / "sweep"))
     assert 1 <= kept < 12
-    proc = ok(hilctl(*args, cwd=tmp_path))
-    assert f"12 points, {kept} already finished" in proc.stdout and len(table(tmp_path / "sweep")) == 12
+    call = ok(hilctl(*args, cwd=tmp_path))
+    assert f"12 points, {kept} already finished" in call.out and len(table(tmp_path / "sweep")) == 12
 
 
 # --- the summary ------------------------------------------------------------------------------------
 
 
 def test_report_of_a_sweep_summarises_each_group_over_its_seeds(base, tmp_path):
-    proc = ok(hilctl("report", base, "--json", tmp_path / "s.json", "--plot", tmp_path / "figs", cwd=tmp_path))
+    call = ok(hilctl("report", base, "--json", tmp_path / "s.json", "--plot", tmp_path / "figs", cwd=tmp_path))
     summary = json.loads((tmp_path / "s.json").read_text(encoding="utf-8"))
     assert summary["metric"] == "mean_abs_e_after" and summary["joint"] == "mean"
     assert summary["finished"] == N_BASE and len(summary["groups"]) == 8
@@ -394,7 +403,7 @@ def test_report_of_a_sweep_summarises_each_group_over_its_seeds(base, tmp_path):
     clean = [g for g in summary["groups"] if g["faults"] == 0]
     assert len(clean) == 4
     assert summary["best"] == min(clean, key=lambda g: g["mean"])
-    assert "best point: " + summary["best"]["controller"] in proc.stdout.replace("\n", " ")
+    assert "best point: " + summary["best"]["controller"] in call.out.replace("\n", " ")
     figures = sorted(p.name for p in (tmp_path / "figs").iterdir())
     assert figures == ["sweep-mean_abs_e_after-box.png", "sweep-mean_abs_e_after-vs-controller.reaching.k.png",
                        "sweep-mean_abs_e_after-vs-safety.max_tracking_error.png"]
@@ -403,14 +412,31 @@ def test_report_of_a_sweep_summarises_each_group_over_its_seeds(base, tmp_path):
 
 
 def test_report_of_a_sweep_takes_a_metric_and_a_joint(base, tmp_path):
-    proc = ok(hilctl("report", base, "--metric", "rms_tau", "--joint", "2", "--json", "-", cwd=tmp_path))
-    summary = json.loads(proc.stdout)
+    call = ok(hilctl("report", base, "--metric", "rms_tau", "--joint", "2", "--json", "-", cwd=tmp_path))
+    summary = json.loads(call.out)
     assert summary["metric"] == "rms_tau" and summary["joint"] == "shoulder_lift_joint"
     rows = [r for r in table(base) if r["controller"] == "nftsmc" and r["outcome"] == "completed"
             and float(r["controller.reaching.k"]) == 5]
     group = next(g for g in summary["groups"] if g["controller"] == "nftsmc" and g["faults"] == 0
                  and g["params"]["controller.reaching.k"] == 5)
     assert group["worst"] == max(float(r["rms_tau.j2"]) for r in rows)
+
+
+def test_runs_shorter_than_the_transient_say_why_no_point_is_best(tmp_path):
+    """Every point completes, but ends before transient_s: the ranking metric, taken after the transient,
+    has no samples. The summary says so, not that a fault or a missing run is to blame, and names the
+    whole-run metric that does rank the points."""
+    call = ok(hilctl("sweep", "-p", "sim", "--grid", "controller.reaching.k=5,10", "--duration", "0.05",
+                     "--set", "transient_s=0.1", "--no-logs", "-j", "1", "--out", "short", cwd=tmp_path))
+    assert {r["outcome"] for r in table(tmp_path / "short")} == {"completed"}
+    why = ("best point: none (every run ended by 0.05 s, before its transient_s of 0.1 s: mean_abs_e_after, "
+           "measured after the transient, is undefined; rank on the whole run with `hilctl report short --metric "
+           "mean_abs_e`, or sweep runs longer than transient_s)")
+    for out in (call.out, ok(hilctl("report", "short", cwd=tmp_path)).out):
+        assert why in " ".join(out.split()), out
+        assert "has a fault" not in out
+    ranked = ok(hilctl("report", "short", "--metric", "mean_abs_e", cwd=tmp_path)).out
+    assert "best point: e-e-nftsmc at controller.reaching.k=" in ranked, ranked
 
 
 # --- bad input --------------------------------------------------------------------------------------
@@ -423,8 +449,8 @@ def test_report_of_a_sweep_takes_a_metric_and_a_joint(base, tmp_path):
     (["--grid", "observer.eso.omega0=8,-1"], "value -1: Input should be greater than 0"),
     (["--random", "controller.reaching.k=normal:1:2"], "--random controller.reaching.k=normal:1:2: expected uniform"),
     (["--seeds", "3..1"], "--seeds 3..1: "),
-    (["-c", "nope"], "--controller nope: unknown strategy"),
-    (["--backend", "spark"], "--backend spark: expected local or dask"),
+    (["-c", "nope"], "'nope' is not one of 'nftsmc', 'e-nftsmc', 'e-e-nftsmc', 'ctc-pd'"),
+    (["--backend", "spark"], "'spark' is not one of 'local', 'dask'"),
     (["-p", "canbus"], "sweeps run simulated profiles only"),
     (["--out", "OTHER"], "holds another sweep"),
     (["FILE"], "sweep.yaml: grid.observer.eso.omega0: empty value list"),
@@ -434,11 +460,9 @@ def test_bad_input_is_one_error_line_and_exit_2(base, tmp_path, args, expected):
     (tmp_path / "sweep.yaml").write_text("grid:\n  observer.eso.omega0: []\n", encoding="utf-8")
     args = [str(base) if a == "OTHER" else str(tmp_path / "sweep.yaml") if a == "FILE" else a for a in args]
     before = sorted(p.name for p in base.rglob("*"))
-    proc = hilctl("sweep", *args, *SHORT, cwd=tmp_path)
-    assert proc.returncode == 2, f"exit {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
-    assert "Traceback" not in proc.stderr + proc.stdout
-    lines = proc.stderr.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("hilctl: error: ") and expected in lines[0], proc.stderr
+    call = hilctl("sweep", *args, *SHORT, cwd=tmp_path)
+    assert call.code == 2, f"exit {call.code}\nstdout:\n{call.out}\nstderr:\n{call.err}"
+    sole_error_line(call, expected)
     assert not (tmp_path / "logs").exists()
     assert sorted(p.name for p in base.rglob("*")) == before
 
@@ -449,6 +473,6 @@ def test_bad_input_is_one_error_line_and_exit_2(base, tmp_path, args, expected):
     (["--transient", "1"], "--transient applies to a log"),
 ])
 def test_bad_report_options_on_a_sweep(base, tmp_path, args, expected):
-    proc = hilctl("report", base, *args, cwd=tmp_path)
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert expected in proc.stderr and len(proc.stderr.splitlines()) == 1, proc.stderr
+    call = hilctl("report", base, *args, cwd=tmp_path)
+    assert call.code == 2 and "Traceback" not in call.err
+    assert expected in call.err and len(call.err.splitlines()) == 1, call.err

@@ -5,14 +5,11 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_calls import invoke, one_error_line
+from cli_calls import hilctl, invoke, ok, one_error_line
 from test_fast_forms import plain_rk4
 
 from hilctl.builders import load_robot, make_plant
@@ -24,7 +21,6 @@ from hilctl.uncertainty import draw, drawn_names
 
 PER_LINK = "plant.uncertainty.mass_scale={uniform: [0.8, 1.2], per_link: true}"
 ONE_FACTOR = "plant.uncertainty.inertia_scale={normal: [1.0, 0.05]}"
-HILCTL = Path(sys.executable).with_name("hilctl")
 
 
 def uncertainty(*sets: str):
@@ -116,12 +112,9 @@ def test_a_bad_law_is_one_line_naming_the_key(tmp_path, value, expected):
     one_error_line(call, "plant.uncertainty.mass_scale", expected)
 
 
-def _hilctl(*args, cwd: Path) -> subprocess.CompletedProcess:
-    env = {**os.environ, "COLUMNS": "200", "NO_COLOR": "1", "TERM": "dumb"}
-    proc = subprocess.run([str(HILCTL), *map(str, args)], cwd=cwd, env=env, capture_output=True, text=True,
-                          timeout=300)
-    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
-    return proc
+def _hilctl(*args, cwd: Path):
+    """`hilctl ARGS` (a Monte Carlo sweep may take minutes), exit 0 without a traceback."""
+    return ok(hilctl(*args, cwd=cwd, timeout=300))
 
 
 MC = ["sweep", "-p", "paper", "-c", "nftsmc", "-c", "e-e-nftsmc", "--set", PER_LINK, "--seeds", "3",
@@ -142,12 +135,12 @@ def test_a_monte_carlo_sweep_tables_its_draws_resumes_and_reports_envelopes(tmp_
     # Resume: the table cut mid-row, as a kill leaves it; the same command runs the rest, the same table.
     lines = whole.decode().splitlines(keepends=True)
     (folder / "results.csv").write_text("".join(lines[:3]) + lines[3][:30], encoding="utf-8")
-    proc = _hilctl(*MC, cwd=tmp_path)
-    assert "6 points, 2 already finished" in proc.stdout
+    call = _hilctl(*MC, cwd=tmp_path)
+    assert "6 points, 2 already finished" in call.out
     assert (folder / "results.csv").read_bytes() == whole
     # The envelopes: known answers from the table itself.
-    out = _hilctl("report", "mc", "--json", "-", "--plot", "figs", cwd=tmp_path)
-    env = json.loads(out.stdout)["robustness"]["mean_abs_e_after"]
+    report = _hilctl("report", "mc", "--json", "-", "--plot", "figs", cwd=tmp_path)
+    env = json.loads(report.out)["robustness"]["mean_abs_e_after"]
     for e in env:
         values = [np.mean([float(r[f"mean_abs_e_after.j{j}"]) for j in range(1, 7)])
                   for r in rows if r["controller"] == e["controller"]]
@@ -155,5 +148,5 @@ def test_a_monte_carlo_sweep_tables_its_draws_resumes_and_reports_envelopes(tmp_
         assert e["median"] == pytest.approx(np.median(values), rel=1e-12)
         assert e["p5"] <= e["median"] <= e["p95"] <= e["worst"]
     assert (tmp_path / "figs" / "robustness-mean.png").stat().st_size > 10_000
-    shown = _hilctl("report", "mc", cwd=tmp_path).stdout
+    shown = _hilctl("report", "mc", cwd=tmp_path).out
     assert "robustness over 3 draws of the model" in shown

@@ -112,6 +112,13 @@ SLOW_LOOP = (f"rate_hz={RATE_HZ}", f"bus.reply_timeout_s={0.8 * DT:.4f}", f"cont
              f"controller.reaching.k={0.2 / DT:.4f}", f"controller.reaching.epsilon={0.05 / DT:.4f}",
              f"observer.kalman.omega0={4 / DT:.4f}", f"safety.max_tracking_error={0.5 * TRACKING:.3f}",
              f"driver.params.watchdog_s={WATCHDOG_S:.4f}")
+# Bring-up is not paced by the loop: each driver waits for the motors' answers with a timeout of its own
+# (Damiao/MIT replies 0.25 s, a CiA 402 state-machine step 0.5 s by default). Under a one-core quota the VM
+# ran at 2.5 Hz and an emulated arm took longer than those to answer its first enables (MIT joints 5-6
+# silent after 0.25 s, a CiA 402 drive still READY TO SWITCH ON after 0.5 s): 5 periods, at least 0.5 s.
+BRING_UP_S = max(0.5, 5 * DT)
+BRING_UP = {"mit": f"driver.params.reply_timeout_s={BRING_UP_S:.3f}",
+            "cia402": f"driver.params.step_timeout_s={BRING_UP_S:.3f}"}
 SLOW_ARM = ("emulator.physics_rate_hz=100", "plant.q0=[0, 1.5708, 0, -1.5708, 0, 0]")
 BLEND_S = 2.0  # the profiles' trajectory.blend_s: from the measured pose into the reference
 DISABLE = bytes.fromhex("fffffffffffffffd")
@@ -210,7 +217,8 @@ class Emulator:
 
 
 def start_run(profile: str, log_dir: Path, duration: float) -> subprocess.Popen:
-    sets = [a for o in (*SLOW_LOOP, f"log.dir={log_dir}") for a in ("--set", o)]
+    bring_up = BRING_UP[load_profile(profile).profile.driver.name]
+    sets = [a for o in (*SLOW_LOOP, bring_up, f"log.dir={log_dir}") for a in ("--set", o)]
     return subprocess.Popen([str(HILCTL), "run", "-p", profile, "--interface", "socketcan", "--channel", VCAN,
                              "--yes", "--duration", str(duration), *sets],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())

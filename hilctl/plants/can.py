@@ -399,6 +399,11 @@ class CanPlant:
         self._absorb(states)
         return self.q.copy()
 
+    def truth(self) -> np.ndarray:
+        """An arm's true state is unknown (has_truth False: never asked); an emulated one's is
+        canrun.EmulatedCanPlant's."""
+        raise HilctlError("an arm on a bus has no ground truth")
+
     def stop(self) -> None:
         """Zero torque, then disable: on a fault, at the end, on Ctrl-C. Idempotent; an error in the
         sequence is kept to the end of it (the loop holds signals meanwhile)."""

@@ -57,6 +57,10 @@ class SimPlant:
         self._truth = np.zeros((3, n))
         self._y = np.zeros(n)
         self._noise, self._noise_at = np.zeros((0, n)), 0
+        # No motors to report a fault, and every reading is fresh: nothing for supervision to find (empty,
+        # so that its check of the stale counts costs a cycle nothing).
+        self.faults: dict[int, str] = {}
+        self.stale_cycles = np.zeros(0, int)
         # Compile (or load) the integrator's kernels now, on a scratch copy: not in the first period of
         # an emulated arm that must answer a preflight, nor inside a run's first cycle.
         scratch = self._work.copy()
