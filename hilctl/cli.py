@@ -94,6 +94,20 @@ def _on_sigint(signum, frame) -> None:
     raise KeyboardInterrupt("SIGINT")
 
 
+def _unraisable(args) -> None:
+    """A Ctrl-C whose handler ran inside a callback Python cannot raise from (a weakref's callback during
+    an import, a __del__) would be printed as "Exception ignored" and lost while the run went on: it is
+    delivered again a moment later, from another thread, so that it lands in the main thread's own code."""
+    if args.exc_type is not None and issubclass(args.exc_type, KeyboardInterrupt):
+        import _thread
+        import threading
+
+        signum = getattr(signal, interrupt_state["seen"] or "SIGINT", signal.SIGINT)
+        threading.Timer(0.001, _thread.interrupt_main, (signum,)).start()
+        return
+    sys.__unraisablehook__(args)
+
+
 def _internal_error(exc: BaseException) -> int:
     """One line for people and the traceback in a file for a bug report; HILCTL_RAISE_INTERNAL_ERRORS
     (the test suite sets it) lets it through instead, so that no internal error passes a test."""
@@ -134,6 +148,7 @@ def main() -> None:
     logging.captureWarnings(True)  # a library's warning is one line through the formatter, not raw
     stdout = _guard_output()
     signal.signal(signal.SIGINT, _on_sigint)
+    sys.unraisablehook = _unraisable
     interrupt_state["seen"], interrupt_state["said"] = None, False
     code = 0
     sys.argv[1:] = _bare_live_default(sys.argv[1:])

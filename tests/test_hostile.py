@@ -617,3 +617,34 @@ def test_an_unexpected_exception_is_one_line_naming_a_file_with_the_traceback(tm
         assert "Traceback" in details.read_text() and "in broken" in details.read_text()
     finally:
         details.unlink()
+
+
+def test_a_ctrl_c_that_lands_in_a_callback_is_delivered_again(capfd):
+    """Python cannot raise from a weakref's callback (the fuzzer's Ctrl-C landed in one of importlib's
+    during the start-up imports): hilctl's unraisable hook delivers the interrupt again, to the main
+    thread's own code, instead of printing "Exception ignored" and running on."""
+    import weakref
+
+    from hilctl import cli
+
+    def raise_in_callback(_ref):
+        cli._on_sigint(signal.SIGINT, None)
+
+    class Thing:
+        pass
+
+    previous_handler, previous_hook = signal.signal(signal.SIGINT, cli._on_sigint), sys.unraisablehook
+    sys.unraisablehook = cli._unraisable
+    try:
+        thing = Thing()
+        ref = weakref.ref(thing, raise_in_callback)
+        with pytest.raises(KeyboardInterrupt):
+            del thing  # the callback runs here, and its KeyboardInterrupt goes to the hook
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:  # the main thread's own code, where it can be raised
+                time.sleep(0.01)
+    finally:
+        signal.signal(signal.SIGINT, previous_handler)
+        sys.unraisablehook = previous_hook
+        cli.interrupt_state["seen"] = None
+    assert ref() is None and "Exception ignored" not in capfd.readouterr().err
