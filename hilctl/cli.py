@@ -96,14 +96,9 @@ def _on_sigint(signum, frame) -> None:
 
 def _unraisable(args) -> None:
     """A Ctrl-C whose handler ran inside a callback Python cannot raise from (a weakref's callback during
-    an import, a __del__) would be printed as "Exception ignored" and lost while the run went on: it is
-    delivered again a moment later, from another thread, so that it lands in the main thread's own code."""
+    an import, a __del__) is not printed as "Exception ignored": _on_sigint has noted it, and the command's
+    next checkpoint (hilctl.cli_app.checkpoint) raises it where it can stop the command."""
     if args.exc_type is not None and issubclass(args.exc_type, KeyboardInterrupt):
-        import _thread
-        import threading
-
-        signum = getattr(signal, interrupt_state["seen"] or "SIGINT", signal.SIGINT)
-        threading.Timer(0.001, _thread.interrupt_main, (signum,)).start()
         return
     sys.__unraisablehook__(args)
 
@@ -148,7 +143,7 @@ def main() -> None:
     logging.captureWarnings(True)  # a library's warning is one line through the formatter, not raw
     stdout = _guard_output()
     signal.signal(signal.SIGINT, _on_sigint)
-    sys.unraisablehook = _unraisable
+    previous_unraisable, sys.unraisablehook = sys.unraisablehook, _unraisable
     interrupt_state["seen"], interrupt_state["said"] = None, False
     code = 0
     sys.argv[1:] = _bare_live_default(sys.argv[1:])
@@ -185,6 +180,7 @@ def main() -> None:
     if interrupt_state["seen"] is not None and code in (0, 130):
         say_interrupted()
         code = 130
+    sys.unraisablehook = previous_unraisable  # main() runs in-process too (tests)
     sys.exit(code)
 
 

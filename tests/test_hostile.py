@@ -619,13 +619,14 @@ def test_an_unexpected_exception_is_one_line_naming_a_file_with_the_traceback(tm
         details.unlink()
 
 
-def test_a_ctrl_c_that_lands_in_a_callback_is_delivered_again(capfd):
+def test_a_ctrl_c_that_lands_in_a_callback_is_not_printed_and_stops_at_the_next_checkpoint(capfd):
     """Python cannot raise from a weakref's callback (the fuzzer's Ctrl-C landed in one of importlib's
-    during the start-up imports): hilctl's unraisable hook delivers the interrupt again, to the main
-    thread's own code, instead of printing "Exception ignored" and running on."""
+    during the start-up imports) and prints "Exception ignored" with a traceback: hilctl's unraisable hook
+    keeps it quiet, and the interrupt, noted, is raised at the command's next checkpoint."""
     import weakref
 
     from hilctl import cli
+    from hilctl.cli_app import checkpoint
 
     def raise_in_callback(_ref):
         cli._on_sigint(signal.SIGINT, None)
@@ -633,18 +634,16 @@ def test_a_ctrl_c_that_lands_in_a_callback_is_delivered_again(capfd):
     class Thing:
         pass
 
-    previous_handler, previous_hook = signal.signal(signal.SIGINT, cli._on_sigint), sys.unraisablehook
-    sys.unraisablehook = cli._unraisable
+    previous_hook, sys.unraisablehook = sys.unraisablehook, cli._unraisable
     try:
         thing = Thing()
         ref = weakref.ref(thing, raise_in_callback)
+        del thing  # the callback runs here, and its KeyboardInterrupt goes to the hook
+        assert ref() is None and cli.interrupt_state["seen"] == "SIGINT"
         with pytest.raises(KeyboardInterrupt):
-            del thing  # the callback runs here, and its KeyboardInterrupt goes to the hook
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline:  # the main thread's own code, where it can be raised
-                time.sleep(0.01)
+            checkpoint()
     finally:
-        signal.signal(signal.SIGINT, previous_handler)
         sys.unraisablehook = previous_hook
         cli.interrupt_state["seen"] = None
-    assert ref() is None and "Exception ignored" not in capfd.readouterr().err
+    err = capfd.readouterr().err
+    assert "Exception ignored" not in err and "Traceback" not in err, err
