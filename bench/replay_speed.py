@@ -17,10 +17,10 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+from timing import timed
 
 from hilctl.builders import load_robot, make_observer
 from hilctl.experiment import Experiment
@@ -28,15 +28,6 @@ from hilctl.log_reader import read_log
 from hilctl.observers import ekf_step
 from hilctl.profile import load_profile
 from hilctl.replay import replay, replay_log
-
-
-def timed(fn, repeat: int) -> list[float]:
-    out = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - start)
-    return out
 
 
 def show(name: str, times: list[float], run_s: float) -> None:

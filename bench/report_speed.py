@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from timing import timed
 
 from hilctl.log import RunLog
 from hilctl.log_reader import read_log
@@ -33,15 +34,6 @@ def write_log(path: Path, cycles: int) -> None:
         for k in range(cycles):
             row[:] = rng.standard_normal(row.shape) if k % 1000 == 0 else row * 0.999
             log.write_cycle(k, k * 1e-3, row)
-
-
-def timed(fn, repeat: int) -> list[float]:
-    out = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - start)
-    return out
 
 
 def show(name: str, times: list[float]) -> None:
