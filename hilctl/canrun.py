@@ -266,6 +266,14 @@ def emulator_bus(lp: LoadedProfile) -> tuple[str, str]:
     return "socketcand", lp.profile.bus.channel
 
 
+def start_emulator(lp: LoadedProfile, interface: str | None, channel: str | None, n: int) -> EmulatorProcess:
+    """The emulated arm's process for `--emulate`, started, not yet waited for: on `interface` and
+    `channel` (default the profile's channel), or without an interface on the bus emulator_bus picks."""
+    if interface is None:
+        interface, channel = emulator_bus(lp)
+    return EmulatorProcess(lp, interface, channel or lp.profile.bus.channel, n)
+
+
 @dataclass
 class PreflightRow:
     joint: str
@@ -284,7 +292,9 @@ class CanSession:
     stepped `time`; hilctl.lockstep)."""
 
     def __init__(self, lp: LoadedProfile, robot: Robot, host: drivers.Driver, emulate: str | None,
-                 interface: str | None, channel: str | None, time: SteppedTime | None = None):
+                 interface: str | None, channel: str | None, time: SteppedTime | None = None,
+                 process: EmulatorProcess | None = None):
+        """process: for emulate "process", the emulated arm's process if it was started already."""
         p = lp.profile
         self.lp, self.robot, self.host = lp, robot, host
         self.emulated = emulate
@@ -298,11 +308,10 @@ class CanSession:
         fd = {"fd": p.bus.fd, "data_bitrate": p.bus.data_bitrate}
         try:
             if emulate == "process":
-                if interface is None:
-                    self.interface, self.channel = emulator_bus(lp)
-                self.process = EmulatorProcess(lp, self.interface, self.channel, robot.n)
+                self.process = process or start_emulator(lp, interface, channel, robot.n)
+                self.process.wait_ready()
                 options = {"host": self.process.host, "port": self.process.port} if self.process.port else {}
-                self.channel = self.process.channel
+                self.interface, self.channel = self.process.interface, self.process.channel
                 bus = open_bus(self.interface, self.channel, p.bus.bitrate, host.reply_filters(), **fd, **options)
                 truth = self.process.truth.read
             elif emulate == "thread":

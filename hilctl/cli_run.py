@@ -80,15 +80,23 @@ def run(
                           "(plant.kind: can), e.g. --profile canbus")
     address = _live_address(live, live_rate, live_wait, no_pace)
     paced = address is not None and not no_pace
-    experiments = [Experiment(lp, name, emulate, interface, channel, paced) for name in lp.profile.controllers]
-    checkpoint()  # a Ctrl-C while the kernels loaded may have been swallowed: the run must not start
-    writable_log_dir(lp)  # after every other check, so bad input leaves no folder; before the bus opens
-    from hilctl.jit import cache_is_cold
+    experiments: list = []
+    try:
+        for name in lp.profile.controllers:  # an emulated arm starts beside the first one's kernels only
+            experiments.append(Experiment(lp, name, emulate, interface, channel, paced,
+                                          early_emulator=not experiments))
+        checkpoint()  # a Ctrl-C while the kernels loaded may have been swallowed: the run must not start
+        writable_log_dir(lp)  # after every other check, so bad input leaves no folder; before the bus opens
+        from hilctl.jit import cache_is_cold
 
-    if cache_is_cold():
-        console.print("[dim]First run after installing: compiling the control kernels (≈ 10 s, once).[/dim]")
-    stop_on(signal.SIGTERM, signal.SIGHUP)
-    server = None if address is None else _serve_live(address, experiments, live_rate, live_wait)
+        if cache_is_cold():
+            console.print("[dim]First run after installing: compiling the control kernels (≈ 10 s, once).[/dim]")
+        stop_on(signal.SIGTERM, signal.SIGHUP)
+        server = None if address is None else _serve_live(address, experiments, live_rate, live_wait)
+    except BaseException:
+        for exp in experiments:
+            exp.close()
+        raise
     try:
         results, faulted = _run_all(lp, experiments, yes)
     finally:

@@ -82,7 +82,8 @@ class TruthBoard:
 
 
 class EmulatorProcess:
-    """Starts the emulated arm of a profile as a child process and waits until it answers."""
+    """The emulated arm of a profile as a child process: started at once, waited for when needed (the
+    child's start-up, a second or more, overlaps the host's own loading of its kernels)."""
 
     def __init__(self, lp, interface: str, channel: str, n: int):
         self.truth = TruthBoard(n)
@@ -92,6 +93,9 @@ class EmulatorProcess:
             # what a killed child leaves behind goes with the directory.
             self._socket_dir = tempfile.TemporaryDirectory(prefix="hilctl-can-")
             channel = os.path.join(self._socket_dir.name, "bus")
+        self.interface, self.channel = interface, channel
+        self.host = self.port = None
+        self._answering = self._closed = False
         self._stderr = tempfile.TemporaryFile()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "hilctl.emulator_process", str(self.truth.fd)],
@@ -102,12 +106,22 @@ class EmulatorProcess:
             request = {"profile": json.loads(lp.model_dump_json()), "interface": interface, "channel": channel}
             self.proc.stdin.write(json.dumps(request).encode() + b"\n")
             self.proc.stdin.flush()
+        except BaseException:
+            self.close()
+            raise
+
+    def wait_ready(self) -> None:
+        """Until the arm answers on its bus (at once if it already did); closes the child if it never does."""
+        if self._answering:
+            return
+        try:
             ready = self._ready()
         except BaseException:
             self.close()
             raise
         self.interface, self.channel = ready["interface"], ready["channel"]
         self.host, self.port = ready.get("host"), ready.get("port")
+        self._answering = True
 
     def _ready(self) -> dict:
         deadline = time.monotonic() + READY_TIMEOUT_S
@@ -135,7 +149,10 @@ class EmulatorProcess:
         return f"{self.interface}:{self.channel}{where} (emulated arm, process {self.proc.pid})"
 
     def close(self) -> None:
-        """EOF on its stdin tells the child to stop; it is killed if it does not within 2 s."""
+        """EOF on its stdin tells the child to stop; it is killed if it does not within 2 s. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
         try:
             self.proc.stdin.close()
         except OSError:

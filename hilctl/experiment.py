@@ -22,7 +22,7 @@ import hilctl
 from hilctl import observers as obs
 from hilctl import seams
 from hilctl.builders import load_robot, make_controller, make_observer, make_trajectory, per_joint
-from hilctl.canrun import EMULATE_MODES, CanSession, bus_load, injected_faults, make_driver
+from hilctl.canrun import EMULATE_MODES, CanSession, bus_load, injected_faults, make_driver, start_emulator
 from hilctl.clock import PacedClock, RealTimeClock, SimClock, tune_for_realtime, untune
 from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
 from hilctl.driver import DriverError, MotorConfigMismatch
@@ -120,11 +120,13 @@ class Experiment:
 
     def __init__(self, lp: LoadedProfile, controller: str, emulate: bool | str = False,
                  interface: str | None = None, channel: str | None = None, paced: bool = False,
-                 trajectory: seams.Trajectory | None = None):
+                 trajectory: seams.Trajectory | None = None, early_emulator: bool = True):
         """emulate: False (the profile's bus), True (an emulated arm in its own process; in this one on
         `interface` virtual), or one of hilctl.canrun.EMULATE_MODES. paced: a simulation runs at the wall
         clock's pace (a live view) instead of as fast as it can. trajectory: a reference to follow instead
-        of the profile's (an identification's excitation), with `sample(t)` and `start_from(q0)`."""
+        of the profile's (an identification's excitation), with `sample(t)` and `start_from(q0)`.
+        early_emulator: an emulated arm in its own process starts now, its start-up beside this one's
+        loading of the kernels, rather than at connect() (a CLI with several runs starts the first only)."""
         p = lp.profile
         self.lp, self.controller = lp, controller
         self.plant_kind: PlantKind = (kind := plant_kind(lp))
@@ -150,6 +152,7 @@ class Experiment:
             if p.trajectory.blend_s > 0:
                 trajectory = BlendFromPose(trajectory, p.trajectory.blend_s, p.trajectory.relative)
         self.session = None
+        self._emulator = None
         self.consented = False  # set by whoever showed the preflight and got consent
         if kind.on_bus:
             self.host = make_driver(lp, n)
@@ -180,8 +183,14 @@ class Experiment:
             n_cycles=self.n_cycles,
         )
         parts = self.parts
-        compile_kernels(parts["observer"], trajectory, parts["controller"], parts["supervisor"], parts["shaper"],
-                        robot.n)
+        # An emulated arm in a process of its own starts now: its start-up overlaps the kernels' loading.
+        self._emulator = start_emulator(lp, interface, channel, n) if emulate == "process" and early_emulator else None
+        try:
+            compile_kernels(parts["observer"], trajectory, parts["controller"], parts["supervisor"], parts["shaper"],
+                            robot.n)
+        except BaseException:
+            self.close()
+            raise
         self.log_dir = Path(p.log.dir)
 
     @property
@@ -194,14 +203,18 @@ class Experiment:
     def connect(self) -> CanSession:
         """Open the bus (and start the emulated arm); nothing is enabled yet."""
         if self.session is None:
+            process, self._emulator = self._emulator, None  # the session's from here on
             self.session = CanSession(self.lp, self.robot, self.host, self.emulate, self.interface, self.channel,
-                                      self.time)
+                                      self.time, process)
             self.plant = self.session.plant
         return self.session
 
     def close(self) -> None:
         if self.session is not None:
             self.session.close()
+        if self._emulator is not None:
+            self._emulator.close()
+            self._emulator = None
 
     def run(self, progress: Callable[[int], None] | None = None, log_path: Path | None = None,
             log_type: seams.LogFactory = RunLog) -> RunResult:

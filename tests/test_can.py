@@ -232,7 +232,7 @@ def test_the_emulated_arm_process_dies_with_its_parent(tmp_path):
     script = ("import sys, time\nfrom hilctl.profile import load_profile\n"
               "from hilctl.emulator_process import EmulatorProcess\n"
               "p = EmulatorProcess(load_profile('canbus', []), 'socketcand', 'can0', 6)\n"
-              "print(p.proc.pid, flush=True)\ntime.sleep(600)\n")
+              "p.wait_ready()\nprint(p.proc.pid, flush=True)\ntime.sleep(600)\n")
     host = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     child = int(host.stdout.readline())
     os.kill(child, 0)  # alive
@@ -247,6 +247,16 @@ def test_the_emulated_arm_process_dies_with_its_parent(tmp_path):
         time.sleep(0.05)
     os.kill(child, signal.SIGKILL)
     pytest.fail("the emulated arm outlived its parent")
+
+
+def test_an_emulated_arm_started_early_goes_with_an_experiment_that_never_connects(tmp_path):
+    """`--emulate` starts the arm's process while the kernels load, before the run connects; an experiment
+    closed before that (bad input found later, a Ctrl-C) takes the process with it."""
+    exp = Experiment(load_profile("canbus", [f"log.dir={tmp_path}"]), "e-e-nftsmc", emulate=True)
+    child = exp._emulator.proc
+    assert child.poll() is None
+    exp.close()
+    assert child.poll() is not None
 
 
 @pytest.mark.wallclock
