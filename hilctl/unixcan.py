@@ -21,6 +21,7 @@ import socket
 import struct
 import threading
 import time
+from collections.abc import Callable
 
 import can
 
@@ -91,29 +92,58 @@ class _PacketReader:
         return decode(packet, self.channel) if packet else None
 
 
+def _matcher(filters) -> Callable[[can.Message], bool]:
+    """python-can's filter semantics (a frame passes if any filter matches), as one call: BusABC's own
+    check walks every filter's dict for every frame, ~4 µs a frame with six filters. A filter on one
+    whole ID is a set lookup."""
+    if not filters:
+        return lambda msg: True
+    exact, masked = set(), []
+    for f in filters:
+        ext = f.get("extended")
+        full = 0x1FFFFFFF if ext else 0x7FF
+        if ext is not None and f["can_mask"] & full == full and 0 <= f["can_id"] <= full:
+            exact.add((f["can_id"] & full, ext))
+        else:
+            masked.append((f["can_id"], f["can_mask"], ext))
+
+    def matches(msg: can.Message) -> bool:
+        if (msg.arbitration_id, msg.is_extended_id) in exact:
+            return True
+        return any((ext is None or ext == msg.is_extended_id) and (cid ^ msg.arbitration_id) & mask == 0
+                   for cid, mask, ext in masked)
+
+    return matches
+
+
 class UnixCanBus(can.BusABC):
-    """python-can interface `hilctl-unix`: the host's end, connected to a `UnixCanServerBus` at `channel`."""
+    """python-can interface `hilctl-unix`: the host's end, connected to a `UnixCanServerBus` at `channel`.
+    It applies the bus's filters itself (python-can's `_apply_filters`), so that BusABC.recv need not."""
 
     def __init__(self, channel: str, can_filters=None, **kwargs):
         self.channel = self.channel_info = str(channel)
         self._sock = _socket_at(self.channel, listen=False)
         self._reader = _PacketReader(self.channel)
         self._send_lock = threading.Lock()  # canopen's periodic tasks send from their own threads
+        self._matches = _matcher(None)
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
+
+    def _apply_filters(self, filters) -> None:
+        self._matches = _matcher(filters)
 
     def _recv_internal(self, timeout: float | None):
         received = self._reader.received
         if not received:
             readable, _, _ = select.select([self._sock], [], [], timeout)
             if not readable:
-                return None, False
+                return None, True
             msgs = self._reader.read(self._sock)
             if msgs is None:
                 raise can.CanOperationError(f"the far end of {self.channel} is gone")
-            received.extend(msgs)
+            received.extend(m for m in msgs if self._matches(m))
             if not received:
-                return None, False
-        return received.popleft(), False
+                return None, True
+        return received.popleft(), True
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self.send_batch([msg])

@@ -10,6 +10,8 @@ import can
 import numpy as np
 import pytest
 from cli_calls import hilctl, invoke, one_error_line, start
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from test_can import WALL_CLOCK, disabled_ids, frames, run
 
 from hilctl.driver import fd_frame_bits
@@ -18,7 +20,7 @@ from hilctl.experiment import Experiment
 from hilctl.log_reader import read_log
 from hilctl.plants.can import fd_frame_time_s
 from hilctl.profile import load_profile
-from hilctl.unixcan import UnixCanBus, UnixCanServerBus, decode, encode
+from hilctl.unixcan import UnixCanBus, UnixCanServerBus, _matcher, decode, encode
 
 US = 1e-6
 
@@ -222,6 +224,39 @@ def test_frames_cross_the_unix_socket_whole(tmp_path):
         b.shutdown()
         server.shutdown()
     assert not (tmp_path / "bus").exists()
+
+
+@settings(max_examples=300, deadline=None)
+@given(filters=st.lists(st.fixed_dictionaries(
+    {"can_id": st.integers(0, 0x3FFFFFFF), "can_mask": st.sampled_from([0x7FF, 0x1FFFFFFF, 0x7F0, 0, 0xFFFFFFFF])},
+    optional={"extended": st.booleans()}), max_size=4),
+    frames=st.lists(st.tuples(st.integers(0, 0x1FFFFFFF), st.booleans()), min_size=1, max_size=8))
+def test_the_unix_sockets_filters_pass_what_python_cans_would(filters, frames):
+    """UnixCanBus filters frames itself (a set lookup for a filter on one whole ID): the frames it passes
+    are exactly those python-can's own check (BusABC._matches_filters) passes, whatever the filters."""
+    msgs = [can.Message(arbitration_id=aid if ext else aid & 0x7FF, is_extended_id=ext) for aid, ext in frames]
+    reference = can.BusABC.__new__(UnixCanBus)
+    reference._filters = filters or None
+    ours = _matcher(filters)
+    assert [ours(m) for m in msgs] == [can.BusABC._matches_filters(reference, m) for m in msgs]
+
+
+def test_a_filtered_unix_socket_bus_receives_only_what_its_filters_pass(tmp_path):
+    path = str(tmp_path / "bus")
+    server = UnixCanServerBus(path)
+    client = UnixCanBus(path, can_filters=[{"can_id": 0x11, "can_mask": 0x7FF, "extended": False},
+                                           {"can_id": 0x100, "can_mask": 0x700}])
+    try:
+        client.send(can.Message(arbitration_id=0x1, data=b""))  # the server accepts the client
+        assert server.recv(5.0) is not None
+        for aid, ext in [(0x11, True), (0x12, False), (0x11, False), (0x1FF, True), (0x255, False)]:
+            server.send(can.Message(arbitration_id=aid, is_extended_id=ext, data=b""))
+        server.flush_tx()
+        got = [(m.arbitration_id, m.is_extended_id) for m in iter(lambda: client.recv(1.0), None)]
+        assert got == [(0x11, False), (0x1FF, True)]
+    finally:
+        client.shutdown()
+        server.shutdown()
 
 
 def test_a_packet_that_is_not_this_protocol_yields_no_frames():
