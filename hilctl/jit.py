@@ -29,8 +29,12 @@ def kernel(fn):
 
 
 def cache_is_cold() -> bool:
-    """True when no kernel has been compiled into the package's cache yet (the first run after an
-    install); False when it has, or when the package is read-only and the cache lives elsewhere."""
+    """True when no kernel has been compiled into the cache yet (the first run after an install): the
+    package's own, or NUMBA_CACHE_DIR's where that is set; False when it has, or when the package is
+    read-only and the cache lives elsewhere."""
+    elsewhere = os.environ.get("NUMBA_CACHE_DIR")
+    if elsewhere:
+        return not any(Path(elsewhere).rglob("*.nbi"))
     if not os.access(PACKAGE, os.W_OK):
         return False
     return not any(PACKAGE.rglob("__pycache__/*.nbi"))

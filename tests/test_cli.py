@@ -518,3 +518,15 @@ def test_a_bus_where_nothing_answers_refuses_torque():
     session.preflight = lambda: [PreflightRow(f"j{i}_joint", False, float("nan"), False, None) for i in range(6)]
     with pytest.raises(HilctlError, match="preflight failed"):
         cli_run.preflight(_Exp(session), yes=True)
+
+
+def test_the_first_run_note_looks_in_numbas_cache_dir_where_one_is_set(tmp_path, monkeypatch):
+    """`hilctl run` says it is compiling the kernels when their cache is empty: NUMBA_CACHE_DIR's, when set
+    (the VM's), not the package's own folder, which then stays empty."""
+    from hilctl.jit import cache_is_cold
+
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    assert cache_is_cold()
+    (tmp_path / "work_main_hilctl").mkdir()
+    (tmp_path / "work_main_hilctl" / "observers.ekf_step-40.py311.nbi").write_bytes(b"")
+    assert not cache_is_cold()
