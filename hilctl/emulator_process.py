@@ -5,7 +5,7 @@ and every reply would wait for the loop's thread (measured on a slower machine: 
 reply deadline). In a child process it answers at once. The two talk over SocketCAN where a vcan0 is
 up, else over socketcand on 127.0.0.1 (hilctl.socketcand; python-can's `socketcand` client on the
 host), or for CAN FD over a Unix socket (hilctl.unixcan, in a directory only this user can open): all
-stay on this machine.
+stay on this machine. The child's side is hilctl.emulator_child.
 
     parent → child   stdin: one JSON line (the resolved profile, the bus), then nothing; EOF = the
                      parent is gone, and the child exits (also on Linux's parent-death signal)
@@ -20,11 +20,9 @@ import json
 import mmap
 import os
 import select
-import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 
 import numpy as np
@@ -98,7 +96,7 @@ class EmulatorProcess:
         self._answering = self._closed = False
         self._stderr = tempfile.TemporaryFile()
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "hilctl.emulator_process", str(self.truth.fd)],
+            [sys.executable, "-m", "hilctl.emulator_child", str(self.truth.fd)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._stderr, pass_fds=(self.truth.fd,),
             start_new_session=True,  # a Ctrl-C at the terminal is the host's to handle: it disables first
         )
@@ -167,64 +165,3 @@ class EmulatorProcess:
         self.truth.close()
         if self._socket_dir is not None:
             self._socket_dir.cleanup()
-
-
-def _die_with_parent() -> None:
-    """Linux: the kernel sends SIGKILL to this process when its parent dies, whatever kills it."""
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass  # elsewhere the stdin EOF does it
-
-
-def _child(truth_fd: int) -> int:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _die_with_parent()
-    if os.getppid() == 1:
-        return 0  # the parent died before the signal was armed
-    request = json.loads(sys.stdin.readline() or "{}")
-
-    def answer(reply: dict) -> None:
-        sys.stdout.write(json.dumps(reply) + "\n")
-        sys.stdout.flush()
-
-    from hilctl.canrun import ServedArm
-    from hilctl.clock import tune_for_realtime
-    from hilctl.emulator import serve
-    from hilctl.profile import LoadedProfile
-
-    try:
-        lp = LoadedProfile.model_validate(request["profile"])
-        served = ServedArm(lp, request["interface"], request["channel"], host="127.0.0.1", port=0)
-    except HilctlError as exc:
-        answer({"error": str(exc)})
-        return 2
-    board = TruthBoard(served.robot.n, truth_fd)
-    board.write(*served.arm.truth())
-    stop = threading.Event()
-
-    def watch_parent() -> None:
-        sys.stdin.buffer.read()  # returns at EOF: the parent closed the pipe, or died
-        stop.set()
-
-    threading.Thread(target=watch_parent, daemon=True).start()
-    # The arm stands in for motors with controllers of their own: it must not wait behind the host's
-    # real-time threads for a core, so it runs one priority above them. It sleeps between frames and
-    # physics steps, so it cannot starve anything.
-    priority = lp.profile.realtime.priority
-    tune_for_realtime(min(99, priority + 1) if priority else 0, None)
-    served.arm.start()
-    answer({"ready": True, "interface": served.interface, "channel": served.channel,
-            "host": served.host, "port": served.port})
-    try:
-        serve(served.server, served.bus, stop, answered=lambda: board.write(*served.arm.truth()))
-    finally:
-        served.close()
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(_child(int(sys.argv[1])))

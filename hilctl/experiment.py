@@ -21,7 +21,7 @@ import yaml
 import hilctl
 from hilctl import observers as obs
 from hilctl import seams
-from hilctl.builders import load_robot, make_controller, make_observer, make_trajectory, per_joint
+from hilctl.builders import load_robot, make_controller, make_observer, make_plant, make_trajectory, per_joint
 from hilctl.canrun import EMULATE_MODES, CanSession, bus_load, injected_faults, make_driver, start_emulator
 from hilctl.clock import PacedClock, RealTimeClock, SimClock, tune_for_realtime, untune
 from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
@@ -159,7 +159,7 @@ class Experiment:
             self.bus_load = bus_load(lp, self.host)
             if emulate:
                 injected_faults(lp, n)  # checked now, with the rest of the profile
-        self.plant: seams.Plant | None = None if kind.build is None else kind.build(lp, robot, self.dt)
+        self.plant: seams.Plant | None = make_plant(lp, robot, self.dt) if kind.from_profile else None
         if kind.paced:
             clock = RealTimeClock(self.dt) if self.time is None else LockstepClock(self.dt, self.time)
         else:

@@ -2,12 +2,11 @@
 
 PLANT_KINDS is the one place that says what a run does differently for each kind (plant.kind): the
 profile's schema takes its names from it, and hilctl.experiment asks an entry what to do, never which kind
-it is. Kept free of the plants' own imports: hilctl.profile imports it.
+it is. Kept free of the plants' own imports, and of the builders': hilctl.profile imports it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -15,9 +14,7 @@ from hilctl.errors import ProfileError
 from hilctl.log_format import FRAMES_TOPIC, TIMING_TOPIC
 
 if TYPE_CHECKING:
-    from hilctl.model import Robot
     from hilctl.profile import LoadedProfile
-    from hilctl.seams import Plant
 
 
 @dataclass(frozen=True)
@@ -33,20 +30,15 @@ class PlantKind:
     # The log waits for its writer rather than drop: right without a deadline (a simulation can outrun the
     # disk), wrong on hardware.
     lossless_log: bool
-    # The plant, from the profile at the run's period; None: it comes with the bus (Experiment.connect()).
-    build: Callable[[LoadedProfile, Robot, float], Plant] | None
-
-
-def _simulated(lp: LoadedProfile, robot: Robot, dt: float) -> Plant:
-    from hilctl.builders import make_plant  # not at the top: builders imports the profile, which imports this
-
-    return make_plant(lp, robot, dt)
+    # The plant is built from the profile at the run's period (hilctl.builders.make_plant); False: it
+    # comes with the bus (Experiment.connect()).
+    from_profile: bool
 
 
 PLANT_KINDS: dict[str, PlantKind] = {kind.name: kind for kind in (
-    PlantKind("sim", on_bus=False, paced=False, log_topics=(), lossless_log=True, build=_simulated),
+    PlantKind("sim", on_bus=False, paced=False, log_topics=(), lossless_log=True, from_profile=True),
     PlantKind("can", on_bus=True, paced=True, log_topics=(TIMING_TOPIC, FRAMES_TOPIC), lossless_log=False,
-              build=None),
+              from_profile=False),
 )}
 
 
