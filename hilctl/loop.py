@@ -86,8 +86,7 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
         y = plant.start()
         obs.reset(y)
         shaper.reset()
-        if hasattr(traj, "start_from"):  # optional: a fixed reference (Sine) has none; see seams.Trajectory
-            traj.start_from(y)
+        traj.start_from(y)
         log.event(0.0, "start", "run started", f"{parts.n_cycles} cycles")
         clock.start()
         while (k := clock.k) < parts.n_cycles:

@@ -80,8 +80,10 @@ class Supervisor(Protocol):
 
 
 class Trajectory(Protocol):
-    """The reference. One that starts from the measured pose also has start_from(q0), which the loop
-    calls once, before the first cycle (hilctl.trajectory.Sine has none)."""
+    """The reference. The loop calls start_from(q0) with the measured pose once, before the first cycle
+    (a reference that does not start from it, hilctl.trajectory.Sine, ignores it)."""
+
+    def start_from(self, q0: np.ndarray) -> None: ...
 
     def sample(self, t: float) -> Rows: ...
 

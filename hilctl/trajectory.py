@@ -16,6 +16,9 @@ class Sine:
         self.phase = np.asarray(phase, dtype=float)
         self.offset = np.asarray(offset, dtype=float)
 
+    def start_from(self, q0: np.ndarray) -> None:
+        """A fixed reference: where the arm starts changes nothing (BlendFromPose blends into one)."""
+
     def sample(self, t: float) -> np.ndarray:
         """Rows q_d, q̇_d, q̈_d."""
         out = np.empty((3, self.amplitude.size))
