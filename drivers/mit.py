@@ -28,21 +28,51 @@ driver.params (per-joint keys take one value for every joint or a list of n_join
 Bring-up (damiao) first reads each motor's configuration registers (drivers/damiao.py) and refuses the
 run on any difference from the profile; classic firmware has no such registers, and the preflight says
 so: its motors run with no watchdog hilctl can set.
+
+By concern: `mit_codec` (the frames), `mit_params` (driver.params, on the model drivers/common.py shares
+with the CiA 402 driver), `damiao` (Damiao's register protocol), `mit_device` (the emulated motors) and
+this module, the host side (MitDriver). The codec's names stay importable from here.
 """
 
 from __future__ import annotations
 
 import logging
-import math
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import can
 import numpy as np
 from hilctl_drivers import damiao
+from hilctl_drivers.common import frame
+from hilctl_drivers.mit_codec import (  # noqa: F401 - importable from here, as before the split
+    AK_ERRORS,
+    BUS_VOLTAGE_MAX,
+    CLEAR_ERROR,
+    DAMIAO_REFRESH,
+    DAMIAO_REGISTER_ID,
+    DAMIAO_STATUS,
+    DISABLE,
+    DM_J4310,
+    ENABLE,
+    INJECTABLE_FAULTS,
+    SET_ZERO,
+    SPECIAL_PREFIX,
+    Ranges,
+    Reply,
+    ak_fault,
+    damiao_fault,
+    float_to_uint,
+    pack_command,
+    pack_reply,
+    refresh_request,
+    special_frame,
+    uint_to_float,
+    unpack_command,
+    unpack_reply,
+)
+from hilctl_drivers.mit_device import MitDevice
+from hilctl_drivers.mit_params import VARIANTS, ClassicConfig, DamiaoConfig, MitConfig, parse_params  # noqa: F401
 
-from hilctl.driver import (
+from hilctl.driver import (  # noqa: F401 - frame_bits: the bus arithmetic, as the tests read it from here
     CycleFrames,
     DecodeError,
     Driver,
@@ -50,307 +80,11 @@ from hilctl.driver import (
     JointState,
     MotorConfigMismatch,
     Transport,
-    finite_torques,
     frame_bits,
-    param_error,
-    param_number,
-    param_per_joint,
-    params_mapping,
     watchdog_seconds,
 )
 
 log = logging.getLogger(__name__)
-
-VARIANTS = ("damiao", "classic")
-
-# Special frames: FF×7 then the code, on the motor's command ID (§1.5).
-SPECIAL_PREFIX = b"\xff" * 7
-ENABLE, DISABLE, SET_ZERO, CLEAR_ERROR = 0xFC, 0xFD, 0xFE, 0xFB
-# Damiao register/refresh channel (§1.6): [id_lo, id_hi, cmd, RID, d0..d3].
-DAMIAO_REGISTER_ID, DAMIAO_REFRESH = 0x7FF, 0xCC
-
-DAMIAO_STATUS = {
-    0x0: "disabled", 0x1: "enabled", 0x8: "over-voltage", 0x9: "under-voltage", 0xA: "over-current",
-    0xB: "MOS over-temperature", 0xC: "coil over-temperature", 0xD: "communication lost (CAN timeout)",
-    0xE: "overload",
-}
-AK_ERRORS = {
-    0: "none", 1: "over-temperature", 2: "over-current", 3: "over-voltage", 4: "under-voltage",
-    5: "encoder fault", 6: "phase-current unbalance",
-}
-
-# Emulator: injected fault names (normalised: lower case, no separators) → codes. Unknown names map to
-# the generic code (Damiao overload, AK over-current) so an injected fault is never silently dropped.
-_DAMIAO_FAULT_CODES = {
-    "overvoltage": 0x8, "undervoltage": 0x9, "overcurrent": 0xA, "overtemp": 0xB, "overtemperature": 0xB,
-    "mosovertemp": 0xB, "coilovertemp": 0xC, "motorovertemp": 0xC, "rotorovertemp": 0xC, "commlost": 0xD,
-    "communicationlost": 0xD, "cantimeout": 0xD, "timeout": 0xD, "overload": 0xE,
-}
-_AK_FAULT_CODES = {
-    "overtemp": 1, "overtemperature": 1, "mosovertemp": 1, "coilovertemp": 1, "motorovertemp": 1,
-    "overcurrent": 2, "overvoltage": 3, "undervoltage": 4, "encoder": 5, "encoderfault": 5,
-    "phaseunbalance": 6, "phasecurrentunbalance": 6,
-}
-_DAMIAO_GENERIC_FAULT, _AK_GENERIC_FAULT = 0xE, 2
-# The names `emulator.faults.motor_fault` may inject (normalised), checked before a rehearsal starts: a
-# misspelt name would otherwise be injected as the generic fault and the rehearsal test something else.
-INJECTABLE_FAULTS = frozenset(_DAMIAO_FAULT_CODES) | frozenset(_AK_FAULT_CODES)
-
-
-# --------------------------------------------------------------------------------------------- codec
-
-
-@dataclass(frozen=True)
-class Ranges:
-    """One motor's MIT scaling: p, v, t in ±max; kp in 0..kp_max, kd in 0..kd_max."""
-
-    p_max: float
-    v_max: float
-    t_max: float
-    kp_max: float = 500.0
-    kd_max: float = 5.0
-
-
-DM_J4310 = Ranges(12.5, 30.0, 10.0)
-BUS_VOLTAGE_MAX = 40.0  # V: the 7-byte reply's last byte spans 0..40 V in 8 bits
-
-
-@dataclass(frozen=True)
-class Reply:
-    motor_id: int  # damiao: ID[3:0] only; classic: data[0]
-    p: float
-    v: float
-    tau: float
-    code: int  # damiao: status nibble; classic: AK error byte (0 on 6- and 7-byte replies)
-    temperatures: tuple[float, ...]
-    bus_voltage: float | None = None  # classic 7-byte replies (Mini Cheetah firmware), V
-
-
-def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
-    """Clamp, then truncate like the firmware (bgkatz math_ops.c): never wraps, never rounds."""
-    if math.isnan(x):
-        raise ValueError("cannot encode NaN")
-    top = (1 << bits) - 1
-    if x >= hi:  # the ends exactly: (hi − lo)·top/(hi − lo) can come out a hair under top in float64
-        return top
-    if x <= lo:
-        return 0
-    u = int((x - lo) * top / (hi - lo))
-    return min(max(u, 0), top)
-
-
-def uint_to_float(u: int, lo: float, hi: float, bits: int) -> float:
-    return u * (hi - lo) / ((1 << bits) - 1) + lo
-
-
-def pack_command(p: float, v: float, kp: float, kd: float, t: float, ranges: Ranges) -> bytes:
-    """Classic MIT order, big-endian bit packing: P16 V12 KP12 KD12 T12."""
-    r = ranges
-    pi = float_to_uint(p, -r.p_max, r.p_max, 16)
-    vi = float_to_uint(v, -r.v_max, r.v_max, 12)
-    kpi = float_to_uint(kp, 0.0, r.kp_max, 12)
-    kdi = float_to_uint(kd, 0.0, r.kd_max, 12)
-    ti = float_to_uint(t, -r.t_max, r.t_max, 12)
-    return bytes((pi >> 8, pi & 0xFF, vi >> 4, (vi & 0xF) << 4 | kpi >> 8, kpi & 0xFF,
-                  kdi >> 4, (kdi & 0xF) << 4 | ti >> 8, ti & 0xFF))
-
-
-def unpack_command(data: bytes, ranges: Ranges) -> tuple[float, float, float, float, float]:
-    """(p, v, kp, kd, t) of an 8-byte command frame."""
-    if len(data) != 8:
-        raise DecodeError(f"MIT command has {len(data)} data bytes, expected 8")
-    r = ranges
-    pi = data[0] << 8 | data[1]
-    vi = data[2] << 4 | data[3] >> 4
-    kpi = (data[3] & 0xF) << 8 | data[4]
-    kdi = data[5] << 4 | data[6] >> 4
-    ti = (data[6] & 0xF) << 8 | data[7]
-    return (uint_to_float(pi, -r.p_max, r.p_max, 16), uint_to_float(vi, -r.v_max, r.v_max, 12),
-            uint_to_float(kpi, 0.0, r.kp_max, 12), uint_to_float(kdi, 0.0, r.kd_max, 12),
-            uint_to_float(ti, -r.t_max, r.t_max, 12))
-
-
-def _pack_pvt(p: float, v: float, tau: float, r: Ranges) -> bytes:
-    pi = float_to_uint(p, -r.p_max, r.p_max, 16)
-    vi = float_to_uint(v, -r.v_max, r.v_max, 12)
-    ti = float_to_uint(tau, -r.t_max, r.t_max, 12)
-    return bytes((pi >> 8, pi & 0xFF, vi >> 4, (vi & 0xF) << 4 | ti >> 8, ti & 0xFF))
-
-
-def _byte(x: float) -> int:
-    return min(max(int(x), 0), 255)
-
-
-def pack_reply(motor_id: int, p: float, v: float, tau: float, ranges: Ranges, variant: str, *,
-               code: int = 0, temperatures: Sequence[float] = (), dlc: int = 8, bus_voltage: float = 24.0) -> bytes:
-    """A reply frame's data. damiao: code = status nibble, temperatures = (T_MOS, T_rotor); classic:
-    code = AK error byte and temperatures = (T,) on 8 bytes, neither on 6."""
-    temps = [_byte(t) for t in temperatures]
-    if variant == "damiao":
-        temps = (temps + [0, 0])[:2]
-        return bytes(((code & 0xF) << 4 | motor_id & 0xF,)) + _pack_pvt(p, v, tau, ranges) + bytes(temps)
-    if variant != "classic":
-        raise ValueError(f"unknown MIT variant {variant!r}")
-    body = bytes((motor_id & 0xFF,)) + _pack_pvt(p, v, tau, ranges)
-    if dlc == 6:
-        return body
-    if dlc == 7:
-        return body + bytes((min(max(round(bus_voltage / BUS_VOLTAGE_MAX * 255), 0), 255),))
-    if dlc != 8:
-        raise ValueError(f"classic MIT replies have 6, 7 or 8 data bytes, not {dlc}")
-    return body + bytes(((temps + [0])[0], code & 0xFF))
-
-
-def unpack_reply(data: bytes, ranges: Ranges, variant: str) -> Reply:
-    allowed = (8,) if variant == "damiao" else (6, 7, 8)
-    if len(data) not in allowed:
-        raise DecodeError(f"{variant} MIT reply has {len(data)} data bytes, expected {' or '.join(map(str, allowed))}")
-    r = ranges
-    p = uint_to_float(data[1] << 8 | data[2], -r.p_max, r.p_max, 16)
-    v = uint_to_float(data[3] << 4 | data[4] >> 4, -r.v_max, r.v_max, 12)
-    tau = uint_to_float((data[4] & 0xF) << 8 | data[5], -r.t_max, r.t_max, 12)
-    if variant == "damiao":
-        return Reply(data[0] & 0xF, p, v, tau, data[0] >> 4, (float(data[6]), float(data[7])))
-    if len(data) == 6:
-        return Reply(data[0], p, v, tau, 0, ())
-    if len(data) == 7:
-        return Reply(data[0], p, v, tau, 0, (), data[6] * BUS_VOLTAGE_MAX / 255)
-    return Reply(data[0], p, v, tau, data[7], (float(data[6]),))
-
-
-def special_frame(code: int) -> bytes:
-    return SPECIAL_PREFIX + bytes((code,))
-
-
-def refresh_request(command_id: int) -> bytes:
-    """Damiao status refresh on 0x7FF: answered with a normal reply, changes nothing."""
-    return bytes((command_id & 0xFF, command_id >> 8, DAMIAO_REFRESH, 0, 0, 0, 0, 0))
-
-
-def damiao_fault(code: int) -> str | None:
-    """Fault text of a Damiao status nibble; None for disabled/enabled. Undefined codes are faults."""
-    if code in (0x0, 0x1):
-        return None
-    return DAMIAO_STATUS.get(code, f"unknown status 0x{code:X}")
-
-
-def ak_fault(code: int) -> str | None:
-    if code == 0:
-        return None
-    return AK_ERRORS.get(code, f"unknown error code {code}")
-
-
-def _frame(arbitration_id: int, data: bytes) -> can.Message:
-    return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, dlc=len(data))
-
-
-# ------------------------------------------------------------------------------------ configuration
-
-
-@dataclass(frozen=True)
-class MitConfig:
-    variant: str
-    command_ids: tuple[int, ...]
-    reply_ids: tuple[int, ...]  # damiao: MST_ID per joint; classic: (master_id,)
-    reply_dlc: int
-    ranges: tuple[Ranges, ...]
-    direction: tuple[int, ...]
-    offset: tuple[float, ...]
-    reply_timeout_s: float
-
-
-_COMMON_KEYS = {"variant", "command_ids", "p_max", "v_max", "t_max", "kp_max", "kd_max", "direction", "offset",
-                "reply_timeout_s", "watchdog_s"}
-_VARIANT_KEYS = {"damiao": {"reply_ids"}, "classic": {"master_id", "reply_dlc"}}
-
-
-_bad, _number = param_error, param_number
-
-
-def _per_joint(params: Mapping, key: str, n: int, default: float | None = None) -> list[float]:
-    """One number for every joint, or a list of n; required when there is no default."""
-    values = param_per_joint(params, key, n, default)
-    if values is None:
-        raise DriverError(f"driver.params.{key}: required (one value or a list of {n})")
-    return values
-
-
-def _can_id(key: str, value: Any, top: int = 0x7FF) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= top:
-        raise _bad(key, value, f"expected an integer ID in 0..0x{top:X}")
-    return value
-
-
-def _id_list(params: Mapping, key: str, n: int, top: int) -> tuple[int, ...]:
-    if key not in params:
-        raise DriverError(f"driver.params.{key}: required (a list of {n} IDs)")
-    value = params[key]
-    if not isinstance(value, (list, tuple)) or len(value) != n:
-        raise _bad(key, value, f"expected a list of {n} IDs, one per joint")
-    ids = tuple(_can_id(key, x, top) for x in value)
-    dup = sorted({i for i in ids if ids.count(i) > 1})
-    if dup:
-        raise _bad(key, list(value), f"duplicate ID(s) {', '.join(f'0x{i:03X}' for i in dup)}")
-    return ids
-
-
-def parse_params(params: Mapping[str, Any] | None, n_joints: int) -> MitConfig:
-    """Validate the profile's driver.params; every error names the key and the bad value."""
-    params = params_mapping(params, n_joints, "MIT")
-    n = n_joints
-    variant = params.get("variant")
-    if variant not in VARIANTS:
-        raise _bad("variant", variant, f"expected one of {', '.join(VARIANTS)}")
-    # Unknown keys are errors: a misspelt `direction` silently defaulting to +1 would reverse a joint.
-    for key in params:
-        if key not in _COMMON_KEYS | _VARIANT_KEYS[variant]:
-            allowed = ", ".join(sorted(_COMMON_KEYS | _VARIANT_KEYS[variant]))
-            raise _bad(key, params[key], f"unknown key for variant {variant!r}; known keys: {allowed}")
-
-    # Classic replies carry the motor ID in one byte (data[0]), so larger IDs could not be routed.
-    command_ids = _id_list(params, "command_ids", n, 0x7FF if variant == "damiao" else 0xFF)
-    if variant == "damiao":
-        reply_ids = _id_list(params, "reply_ids", n, 0x7FF)
-        if 0 in reply_ids:  # the vendor forbids it, and 0x000 is also the CANopen NMT COB-ID
-            raise _bad("reply_ids", list(params["reply_ids"]), "MST_ID 0x000 is not allowed")
-        if DAMIAO_REGISTER_ID in command_ids:
-            raise _bad("command_ids", list(params["command_ids"]), "0x7FF is Damiao's register/refresh ID")
-        if DAMIAO_REGISTER_ID in reply_ids:
-            raise _bad("reply_ids", list(params["reply_ids"]), "0x7FF is Damiao's register/refresh ID")
-        clash = sorted(set(reply_ids) & set(command_ids))
-        if clash:
-            raise _bad("reply_ids", list(params["reply_ids"]),
-                       f"ID(s) {', '.join(f'0x{i:03X}' for i in clash)} are also command_ids")
-        reply_dlc = 8
-    else:
-        master = _can_id("master_id", params.get("master_id", 0))
-        if master in command_ids:
-            raise _bad("master_id", master, "the host/master ID is also one of command_ids")
-        reply_ids = (master,)
-        reply_dlc = params.get("reply_dlc", 8)
-        if reply_dlc not in (6, 7, 8) or isinstance(reply_dlc, bool):
-            raise _bad("reply_dlc", reply_dlc, "expected 6 (Mini Cheetah), 7 (Mini Cheetah with bus voltage) or 8 "
-                                               "(AK with temperature and error)")
-
-    limits = {}
-    for key, default in (("p_max", None), ("v_max", None), ("t_max", None), ("kp_max", 500.0), ("kd_max", 5.0)):
-        # No defaults for p/v/t: a wrong torque scale silently multiplies every command.
-        values = _per_joint(params, key, n, default)
-        if any(x <= 0 for x in values):
-            raise _bad(key, params[key], "expected values > 0")
-        limits[key] = values
-    ranges = tuple(Ranges(*(limits[k][j] for k in ("p_max", "v_max", "t_max", "kp_max", "kd_max")))
-                   for j in range(n))
-    direction = _per_joint(params, "direction", n, 1.0)
-    if any(d not in (1.0, -1.0) for d in direction):
-        raise _bad("direction", params["direction"], "expected +1 or -1 per joint")
-    offset = _per_joint(params, "offset", n, 0.0)
-    watchdog_seconds(params, None)  # a bad value is an error now, not at bring-up
-    timeout = _number("reply_timeout_s", params.get("reply_timeout_s", 0.25))
-    if not 0 < timeout <= 10:
-        raise _bad("reply_timeout_s", params["reply_timeout_s"], "expected seconds in (0, 10]")
-    return MitConfig(variant, command_ids, reply_ids, reply_dlc, ranges,
-                     tuple(int(d) for d in direction), tuple(offset), timeout)
 
 
 # ------------------------------------------------------------------------------------- host side
@@ -374,7 +108,7 @@ class MitDriver(Driver):
 
     # -- frames
     def _special(self, code: int) -> list[can.Message]:
-        return [_frame(cid, special_frame(code)) for cid in self.config.command_ids]
+        return [frame(cid, special_frame(code)) for cid in self.config.command_ids]
 
     def enable_frames(self) -> list[can.Message]:
         return self._special(ENABLE)
@@ -393,10 +127,10 @@ class MitDriver(Driver):
         return self._special(CLEAR_ERROR)
 
     def cycle(self, tau: np.ndarray) -> CycleFrames:
-        tau = finite_torques(tau, self.n)  # last line of defence
         c = self.config
+        tau = c.motor_torques(tau)  # last line of defence: a non-finite torque never reaches a motor
         # Pure torque: kp = kd = 0 makes p and v irrelevant; pack_command clamps t to ±t_max.
-        frames = [_frame(c.command_ids[j], pack_command(0.0, 0.0, 0.0, 0.0, c.direction[j] * tau[j], c.ranges[j]))
+        frames = [frame(c.command_ids[j], pack_command(0.0, 0.0, 0.0, 0.0, tau[j], c.ranges[j]))
                   for j in range(self.n)]
         return CycleFrames(frames, expected=self.n)
 
@@ -427,7 +161,7 @@ class MitDriver(Driver):
             reply = unpack_reply(data, c.ranges[j], "classic")
             fault = ak_fault(reply.code)
         d = c.direction[j]
-        return j, JointState(q=d * reply.p + c.offset[j], v=d * reply.v, tau=d * reply.tau, status=reply.code,
+        return j, JointState(q=c.joint_position(j, reply.p), v=d * reply.v, tau=d * reply.tau, status=reply.code,
                              fault=fault, temperatures=reply.temperatures, bus_voltage=reply.bus_voltage)
 
     @staticmethod
@@ -580,20 +314,12 @@ class MitDriver(Driver):
     def probe(self, transport: Transport) -> dict[int, JointState]:
         c = self.config
         if c.variant == "damiao":
-            frames = [_frame(DAMIAO_REGISTER_ID, refresh_request(cid)) for cid in c.command_ids]
+            frames = [frame(DAMIAO_REGISTER_ID, refresh_request(cid)) for cid in c.command_ids]
         else:  # FD is answered by every classic firmware and leaves the motor disabled
             frames = self.disable_frames()
         transport.send(frames)
         return transport.collect(self, self.n, c.reply_timeout_s)
 
 
-# The emulated motors live in hilctl_drivers.mit_device (they import this module's codec).
-def __getattr__(name: str):
-    if name in ("DEVICE", "MitDevice"):
-        from hilctl_drivers.mit_device import MitDevice
-
-        return MitDevice
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 DRIVER = MitDriver
+DEVICE = MitDevice

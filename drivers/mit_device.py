@@ -7,7 +7,8 @@ from typing import Any
 
 import can
 from hilctl_drivers import damiao
-from hilctl_drivers.mit import (
+from hilctl_drivers.common import frame
+from hilctl_drivers.mit_codec import (
     _AK_FAULT_CODES,
     _AK_GENERIC_FAULT,
     _DAMIAO_FAULT_CODES,
@@ -20,11 +21,10 @@ from hilctl_drivers.mit import (
     SET_ZERO,
     SPECIAL_PREFIX,
     Ranges,
-    _frame,
     pack_reply,
-    parse_params,
     unpack_command,
 )
+from hilctl_drivers.mit_params import parse_params
 
 from hilctl.driver import Device, EmulatedArm
 
@@ -84,7 +84,7 @@ class MitDevice(Device):
             if rid == damiao.TIMEOUT:
                 _set_watchdog(arm, j, regs[rid] * damiao.TIMEOUT_UNIT_S)
         reply = data[:4] + damiao.encode_value(rid, regs[rid])
-        return [_frame(int(self.bank.value(j, damiao.MST_ID)), reply)]
+        return [frame(int(self.bank.value(j, damiao.MST_ID)), reply)]
 
     def handle(self, msg: can.Message, arm: EmulatedArm) -> list[can.Message]:
         c = self.config
@@ -127,7 +127,7 @@ class MitDevice(Device):
         elif special is None and not faulted and arm.enabled(j):
             p_des, v_des, kp, kd, t_ff = unpack_command(data, self._ranges(j))
             d, t_max = c.direction[j], self._ranges(j).t_max
-            q_m, v_m = d * (q - c.offset[j]), d * v
+            q_m, v_m = c.motor_position(j, q), d * v
             tau_m = min(max(kp * (p_des - q_m) + kd * (v_des - v_m) + t_ff, -t_max), t_max)
             arm.set_torque(j, d * tau_m)
         return [reply]
@@ -149,9 +149,9 @@ class MitDevice(Device):
         else:
             code = _fault_code(fault, "classic") if fault else 0
             temps, reply_id = (self.temperatures_c,), c.reply_ids[0]
-        data = pack_reply(cid, d * (q - c.offset[j]), d * v, d * tau, self._ranges(j), c.variant,
+        data = pack_reply(cid, c.motor_position(j, q), d * v, d * tau, self._ranges(j), c.variant,
                           code=code, temperatures=temps, dlc=c.reply_dlc)
-        return _frame(reply_id, data)
+        return frame(reply_id, data)
 
 
 def _feed(arm: EmulatedArm, j: int) -> None:

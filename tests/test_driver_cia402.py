@@ -204,6 +204,11 @@ def test_bits_per_cycle_and_filters():
         ({"offset": float("nan")}, r"driver\.params\.offset: expected a finite number \(got nan\)"),
         ({"step_timeout_s": 0}, r"driver\.params\.step_timeout_s: expected seconds in \(0, 60\] \(got 0\)"),
         ({"directoin": 1}, r"driver\.params\.directoin: unknown key; known keys: node_ids"),
+        ({"counts_per_rad_per_s": None}, r"driver\.params\.counts_per_rad_per_s: expected a finite number \(got None"),
+        ({"rated_torque_mNm": None}, r"driver\.params\.rated_torque_mNm: expected a finite number \(got None\)"),
+        ({"heartbeat_node_id": 3}, r"driver\.params\.heartbeat_node_id: expected the host's own node-ID.* \(got 3\)"),
+        ({"heartbeat_node_id": 128}, r"driver\.params\.heartbeat_node_id: expected the host's own node-ID"),
+        ({"watchdog_s": 0}, r"driver\.params\.watchdog_s: expected seconds in \[0\.001, 60\] \(got 0\)"),
     ],
 )
 def test_parameter_errors_name_the_key_and_value(override, message):

@@ -275,6 +275,11 @@ def test_direction_and_offset_mapping():
         (classic_params(command_ids=[1, 2, 3, 4, 5, 0x100]), "command_ids", "256"),
         (classic_params(reply_dlc=5), "reply_dlc", "5"),
         (classic_params(reply_timeout_s=0), "reply_timeout_s", "0"),
+        (classic_params(reply_dlc=True), "reply_dlc", "True"),
+        (damiao_params(reply_ids=[0x11, 0x12, 0x13, 0x14, 0x15, 0x7FF]), "reply_ids", "2047"),
+        (damiao_params(watchdog_s="1"), "watchdog_s", "'1'"),
+        (damiao_params(watchdog_s=None), "watchdog_s", "None"),  # only an absent key takes the default
+        (damiao_params(kd_max=None), "kd_max", "None"),
     ],
 )
 def test_parameter_errors_name_the_key_and_value(params, key, value):

@@ -49,7 +49,9 @@ statusword other than OPERATION ENABLED decodes as a fault (a drive that quick-s
 would otherwise silently stop producing torque); a failed bring-up disables every drive again.
 
 The package, by concern: `protocol` (COB-IDs, objects, controlwords, power states, the PDO codec),
-`params` (driver.params), `dictionary` (the object dictionary both sides use), `host` (Cia402Driver) and
+`params` (driver.params, on the model drivers/common.py shares with the MIT driver), `dictionary` (the
+object dictionary both sides use), `sdo` (bring-up's SDO work and PDO mapping), `watch` (the heartbeat and
+the drives' watchdog), `power` (the power state machine's walks up and down), `host` (Cia402Driver) and
 `device` (the emulated drive, Cia402Device).
 """
 

@@ -13,18 +13,14 @@ from typing import Any
 
 import can
 import canopen
+import hilctl_drivers.cia402.watch as watch  # not `from hilctl_drivers.cia402`: the package imports this module
 from canopen.objectdictionary import (
     ODRecord,
     ODVariable,
 )
 from canopen.sdo import SdoAbortedError
-from hilctl_drivers.cia402 import watch
-from hilctl_drivers.cia402.dictionary import (
-    build_object_dictionary,
-)
-from hilctl_drivers.cia402.params import (
-    parse_params,
-)
+from hilctl_drivers.cia402.dictionary import build_object_dictionary
+from hilctl_drivers.cia402.params import parse_params
 from hilctl_drivers.cia402.protocol import (
     CONTROLWORD,
     CW_FAULT_RESET,
@@ -322,7 +318,7 @@ class Cia402Device(Device):
         """(position increments, velocity units, torque ‰) of a joint state, clamped to their types."""
         c = self.config
         dr = c.direction[j]
-        pos = _clamped_round(dr * (q - c.offset[j]) * c.counts_per_rad[j], I32_MIN, I32_MAX)
+        pos = _clamped_round(c.motor_position(j, q) * c.counts_per_rad[j], I32_MIN, I32_MAX)
         vel = 0 if c.counts_per_rad_per_s is None else _clamped_round(dr * v * c.counts_per_rad_per_s[j],
                                                                        I32_MIN, I32_MAX)
         torque = _clamped_round(dr * tau / (self.rated_torque_mNm[j] / 1000.0) * 1000.0, I16_MIN, I16_MAX)

@@ -1,4 +1,5 @@
-"""Host side: bring-up over SDO/NMT/PDO, the cycle's codec, shut-down and probe."""
+"""Host side: the cycle's codec, the drives' configuration and bring-up over SDO/NMT/PDO (the power state
+machine's walks are `power`), shut-down and probe."""
 
 from __future__ import annotations
 
@@ -10,31 +11,19 @@ from typing import Any
 
 import can
 import canopen
+import hilctl_drivers.cia402.watch as watch  # not `from hilctl_drivers.cia402`: the package imports this module
 import numpy as np
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
-from hilctl_drivers.cia402 import watch
-from hilctl_drivers.cia402.dictionary import (
-    build_object_dictionary,
-)
-from hilctl_drivers.cia402.params import (
-    parse_params,
-)
+from hilctl_drivers.cia402.dictionary import build_object_dictionary
+from hilctl_drivers.cia402.params import parse_params
+from hilctl_drivers.cia402.power import PowerStateMachine, Refused
 from hilctl_drivers.cia402.protocol import (
     CST_SUPPORTED_BIT,
-    CW_DISABLE_OPERATION,
-    CW_DISABLE_VOLTAGE,
     CW_ENABLE_OPERATION,
-    CW_FAULT_RESET,
-    CW_SHUTDOWN,
-    CW_SWITCH_ON,
     EMCY_BASE,
     ERROR_CODE,
-    EXCHANGE_TIMEOUT_S,
-    FAULT,
-    FAULT_REACTION_ACTIVE,
     HEARTBEAT_BASE,
     MAX_TORQUE,
-    MIN_EXCHANGE_PERIOD_S,
     MODE_CST,
     MODES_OF_OPERATION,
     MODES_OF_OPERATION_DISPLAY,
@@ -42,24 +31,18 @@ from hilctl_drivers.cia402.protocol import (
     NMT_START,
     OPERATION_ENABLED,
     POSITION_ACTUAL,
-    QUICK_STOP_ACTIVE,
     RATED_TORQUE,
-    READY,
     RPDO1_BASE,
     SDO_TX_BASE,
     STATUSWORD,
     SUPPORTED_DRIVE_MODES,
     SW_FAULT_BIT,
-    SWITCHED_ON,
     TARGET_TORQUE,
     TORQUE_ACTUAL,
     TPDO1_BASE,
     TPDO2_BASE,
     VELOCITY_ACTUAL,
-    WALK_LIMIT_STEPS,
-    _frame,
     emcy_text,
-    nmt_frame,
     pack_rpdo1,
     state_of,
     sync_frame,
@@ -69,6 +52,7 @@ from hilctl_drivers.cia402.protocol import (
     unpack_tpdo2,
 )
 from hilctl_drivers.cia402.sdo import configure_pdos, download, sdo, upload
+from hilctl_drivers.common import frame
 
 from hilctl.driver import (
     CycleFrames,
@@ -78,7 +62,6 @@ from hilctl.driver import (
     JointState,
     MotorConfigMismatch,
     Transport,
-    finite_torques,
     frame_bits,
     watchdog_seconds,
 )
@@ -88,11 +71,7 @@ log = logging.getLogger(__name__)
 # ------------------------------------------------------------------------------------- host side
 
 
-class _Refused(Exception):
-    """Internal: the drives did not come up; becomes a DriverError after disabling them again."""
-
-
-class Cia402Driver(Driver):
+class Cia402Driver(PowerStateMachine, Driver):
     """Host side. The per-cycle path (`cycle`, `decode`) is a pure codec: no canopen objects, no SDO, no
     waiting. `bring_up` and `probe` also need ``transport.canopen_network()`` (a canopen.Network on the
     transport's bus and reader thread, as hilctl.plants.can.CanTransport provides) for SDO and NMT; the
@@ -124,21 +103,20 @@ class Cia402Driver(Driver):
 
     def _frames(self, controlwords: list[int], permille: list[int]) -> CycleFrames:
         self._pending.clear()
-        frames = [_frame(cob, pack_rpdo1(cw, p))
+        frames = [frame(cob, pack_rpdo1(cw, p))
                   for cob, cw, p in zip(self._rpdo_ids, controlwords, permille, strict=True)]
         frames.append(sync_frame())
         return CycleFrames(frames, expected=self.n)
 
     def permille(self, tau: np.ndarray) -> list[int]:
         """Joint torques (N·m) as clamped target torques (‰ of each drive's rated torque)."""
-        tau = finite_torques(tau, self.n)  # last line of defence
+        c = self.config
+        tau = c.motor_torques(tau)  # last line of defence: a non-finite torque never reaches a drive
         if None in self._rated:
             missing = [j + 1 for j, r in enumerate(self._rated) if r is None]
             raise DriverError(f"rated torque of joint(s) {missing} unknown: set driver.params.rated_torque_mNm or "
                               f"run bring_up (it reads 0x6076)")
-        c = self.config
-        return [torque_to_permille(c.direction[j] * float(tau[j]), self._rated[j], c.max_torque_permille[j])
-                for j in range(self.n)]
+        return [torque_to_permille(tau[j], self._rated[j], c.max_torque_permille[j]) for j in range(self.n)]
 
     def cycle(self, tau: np.ndarray) -> CycleFrames:
         """RPDO1 per drive (controlword 0x0F, clamped ‰ torque), then SYNC; expects one state per drive."""
@@ -185,7 +163,7 @@ class Cia402Driver(Driver):
         self._last_sw[j] = sw
         d, rated = c.direction[j], self._rated[j]
         tau = math.nan if rated is None else d * torque_permille * rated / 1e6
-        return JointState(q=d * position / c.counts_per_rad[j] + c.offset[j], v=math.nan, tau=tau, status=sw,
+        return JointState(q=c.joint_position(j, position / c.counts_per_rad[j]), v=math.nan, tau=tau, status=sw,
                           fault=self._statusword_fault(j, sw))
 
     def _statusword_fault(self, j: int, sw: int) -> str | None:
@@ -324,7 +302,7 @@ class Cia402Driver(Driver):
                     log.exception("CiA 402: disabling the drives after a failed bring-up failed")
                 if not isinstance(exc, Exception):  # KeyboardInterrupt, SystemExit: as they are
                     raise
-                cause = str(exc) if isinstance(exc, (DriverError, _Refused)) else f"{type(exc).__name__}: {exc}"
+                cause = str(exc) if isinstance(exc, (DriverError, Refused)) else f"{type(exc).__name__}: {exc}"
                 raise DriverError(f"CiA 402 bring-up failed: {cause}; every drive was sent disable "
                                   f"(0x07, 0x06) and NMT pre-operational") from exc
         finally:
@@ -385,104 +363,6 @@ class Cia402Driver(Driver):
                                   f"{c.step_timeout_s:g} s after writing 0x6060 = 10 (CST)")
             time.sleep(0.005)
 
-    def _walk_to_operation_enabled(self, transport: Transport, nodes: list) -> dict[int, JointState]:
-        """The CiA 402 power state machine over RPDO1 + SYNC exchanges with zero target torque, per drive
-        from its own TPDO statusword: 0x06 → READY TO SWITCH ON, 0x07 → SWITCHED ON, 0x0F → OPERATION
-        ENABLED. A drive in FAULT gets one fault reset (0x00, then 0x80: a rising edge of bit 7). Each
-        drive must make its next step within step_timeout_s. 0x0F is only sent to a drive seen SWITCHED ON.
-
-        A reply carries the state from before its own SYNC, so each step shows one exchange late and the
-        command is repeated meanwhile (every command here holds the state it leads to)."""
-        c, n = self.config, self.n
-        step = c.step_timeout_s
-        exchange_timeout = min(EXCHANGE_TIMEOUT_S, step)
-        start = time.monotonic()
-        limit = start + step * WALK_LIMIT_STEPS
-        sw: list[int | None] = [None] * n
-        last: dict[int, JointState] = {}
-        since = [start] * n  # when each drive was first seen in its current state
-        reset_phase: list[str | None] = [None] * n  # None, "low" (0x00 sent), "high" (0x80 sent)
-        reset_at = [0.0] * n
-        resets = [0] * n
-        # The first controlword holds each drive where its statusword (read by SDO) found it.
-        cw = [{OPERATION_ENABLED: CW_ENABLE_OPERATION, SWITCHED_ON: CW_SWITCH_ON, FAULT: CW_DISABLE_VOLTAGE,
-               QUICK_STOP_ACTIVE: CW_DISABLE_VOLTAGE}.get(state_of(s), CW_SHUTDOWN) for s in self._found_sw]
-        zero = [0] * n
-
-        def who(j: int) -> str:
-            return f"node {c.node_ids[j]} (joint {j + 1})"
-
-        while True:
-            started = time.monotonic()
-            sent = list(cw)  # this exchange's replies predate these commands
-            transport.send(self._frames(cw, zero).frames)
-            states = transport.collect(self, n, exchange_timeout)
-            _pace(started)
-            now = time.monotonic()
-            for j, s in states.items():
-                if state_of(s.status) != state_of(sw[j]):
-                    since[j] = now
-                sw[j] = s.status
-                last[j] = s
-            done = True
-            for j in range(n):
-                state = state_of(sw[j])
-                if sw[j] is None:
-                    done = False
-                    if now - since[j] > step:
-                        pdos = f"TPDO1 0x{TPDO1_BASE + c.node_ids[j]:03X}" + (
-                            f" + TPDO2 0x{TPDO2_BASE + c.node_ids[j]:03X}" if c.velocity_pdo else "")
-                        raise _Refused(f"{who(j)}: no feedback ({pdos}) within {step:g} s of NMT start and SYNC")
-                    continue
-                if state in (FAULT, FAULT_REACTION_ACTIVE):
-                    done = False
-                    fault = last[j].fault or f"statusword 0x{sw[j]:04X}"
-                    if reset_phase[j] is None:
-                        if resets[j]:
-                            raise _Refused(f"{who(j)} faulted again after its fault reset: {fault}"
-                                           f"{self._error_code_text(nodes[j])}")
-                        if state == FAULT:  # fault reaction active: wait for FAULT, then reset
-                            log.warning("CiA 402 %s in FAULT at bring-up (%s): one fault reset", who(j), fault)
-                            reset_phase[j], reset_at[j], resets[j] = "low", now, 1
-                        elif now - since[j] > step:
-                            raise _Refused(f"{who(j)} stays in FAULT REACTION ACTIVE for {step:g} s: {fault}")
-                        cw[j] = CW_DISABLE_VOLTAGE
-                    else:
-                        if reset_phase[j] == "low":
-                            reset_phase[j] = "high"
-                        elif now - reset_at[j] > step:
-                            raise _Refused(f"{who(j)} stays in FAULT after a fault reset (0x00 then 0x80): "
-                                           f"{fault}{self._error_code_text(nodes[j])}")
-                        cw[j] = CW_FAULT_RESET  # held high: only the edge resets
-                    continue
-                reset_phase[j] = None  # a reset, if any, is complete
-                if state == OPERATION_ENABLED:
-                    cw[j] = CW_ENABLE_OPERATION
-                    if sent[j] != CW_ENABLE_OPERATION:  # the reply predates a command that may step it back
-                        done = False
-                    continue
-                done = False
-                cw[j] = {SWITCHED_ON: CW_ENABLE_OPERATION, READY: CW_SWITCH_ON,
-                         QUICK_STOP_ACTIVE: CW_DISABLE_VOLTAGE}.get(state, CW_SHUTDOWN)
-                if now - since[j] > step:
-                    raise _Refused(f"{who(j)} still {state} {step:g} s after controlword 0x{cw[j]:02X} "
-                                   f"(last statusword 0x{sw[j]:04X})")
-            if done:
-                return {j: last[j] for j in range(n)}
-            if now > limit:
-                left = ", ".join(f"{who(j)}: {state_of(sw[j])}" for j in range(n)
-                                 if state_of(sw[j]) != OPERATION_ENABLED)
-                raise _Refused(f"drives not in OPERATION ENABLED after {now - start:.2f} s: {left}")
-
-    @staticmethod
-    def _error_code_text(node: canopen.RemoteNode) -> str:
-        """', error code 0x…' from 0x603F by SDO, for a fault message; empty when it cannot be read."""
-        try:
-            code = upload(node, ERROR_CODE, 0, "<H")
-        except Exception:  # noqa: BLE001 - only decorates an error message
-            return ""
-        return f", error code 0x603F = 0x{code:04X} ({emcy_text(code)})"
-
     # -- shut-down
     def shut_down(self, transport: Transport) -> None:
         """Zero torque (0x0F) for one cycle, then disable operation (0x07) and shut down (0x06), each with a
@@ -495,48 +375,6 @@ class Cia402Driver(Driver):
         except Exception:  # noqa: BLE001 - shut_down runs on every stop and must not raise
             log.exception("CiA 402 shut-down failed")
         self._stop_heartbeat()  # after the disable: the drives' watchdogs then see the host gone, and stay off
-
-    def _power_down(self, transport: Transport) -> None:
-        c, n = self.config, self.n
-        if self._pdos_live:
-            enabled = [state_of(s) == OPERATION_ENABLED for s in self._last_sw]
-            self._exchange_best_effort(transport, [CW_ENABLE_OPERATION if e else CW_SHUTDOWN for e in enabled])
-            self._step_down(transport, [CW_DISABLE_OPERATION if e else CW_SHUTDOWN for e in enabled],
-                            (OPERATION_ENABLED,), "disable operation (0x07)")
-            self._step_down(transport, [CW_SHUTDOWN] * n, (OPERATION_ENABLED, SWITCHED_ON, QUICK_STOP_ACTIVE),
-                            "shutdown (0x06)")
-        try:
-            transport.send([nmt_frame(NMT_PRE_OPERATIONAL, nid) for nid in c.node_ids])
-        except Exception:  # noqa: BLE001
-            log.exception("CiA 402 shut-down: sending NMT pre-operational failed")
-        self._pdos_live = False
-
-    def _exchange_best_effort(self, transport: Transport, controlwords: list[int]) -> dict[int, JointState] | None:
-        """One paced exchange; None when the transport failed (logged once per call)."""
-        started = time.monotonic()
-        try:
-            transport.send(self._frames(controlwords, [0] * self.n).frames)
-            states = transport.collect(self, self.n, min(EXCHANGE_TIMEOUT_S, self.config.step_timeout_s))
-        except Exception:  # noqa: BLE001
-            log.exception("CiA 402 shut-down: exchange with controlwords %s failed", controlwords)
-            return None
-        _pace(started)
-        return states
-
-    def _step_down(self, transport: Transport, controlwords: list[int], leave: tuple[str, ...], what: str) -> None:
-        """Repeat one power-down command until no drive with a known statusword is in a state of `leave`."""
-        deadline = time.monotonic() + self.config.step_timeout_s
-        while True:
-            if self._exchange_best_effort(transport, controlwords) is None:
-                return  # the transport is broken: retrying at once would only spin
-            stuck = [j for j in range(self.n) if state_of(self._last_sw[j]) in leave]
-            if not stuck:
-                return
-            if time.monotonic() > deadline:
-                log.warning("CiA 402 shut-down: %s not confirmed by %s", what,
-                            ", ".join(f"node {self.config.node_ids[j]} ({state_of(self._last_sw[j])})"
-                                      for j in stuck))
-                return
 
     # -- preflight
     def probe(self, transport: Transport) -> dict[int, JointState]:
@@ -581,7 +419,7 @@ class Cia402Driver(Driver):
         position = read(POSITION_ACTUAL, "<l", "position actual", True)
         error = read(ERROR_CODE, "<H", "error code", True)
         d = c.direction[j]
-        q = math.nan if position is None else d * position / c.counts_per_rad[j] + c.offset[j]
+        q = math.nan if position is None else c.joint_position(j, position / c.counts_per_rad[j])
         rated = self._rated[j] if self._rated[j] is not None else read(RATED_TORQUE, "<L", "rated torque", False)
         torque = read(TORQUE_ACTUAL, "<h", "torque actual", False)
         tau = d * torque * rated / 1e6 if torque is not None and rated else math.nan
@@ -597,10 +435,3 @@ class Cia402Driver(Driver):
         if problems:
             fault = "; ".join(([fault] if fault else []) + [f"node {nid}: {p}" for p in problems])
         return JointState(q=q, v=v, tau=tau, status=sw, fault=fault)
-
-
-def _pace(started: float) -> None:
-    """Sleep out the rest of MIN_EXCHANGE_PERIOD_S since `started`: never flood the bus with SYNCs."""
-    rest = started + MIN_EXCHANGE_PERIOD_S - time.monotonic()
-    if rest > 0:
-        time.sleep(rest)

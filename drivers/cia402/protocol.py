@@ -9,6 +9,7 @@ import struct
 import can
 from canopen.emcy import EmcyError
 from canopen.profiles.p402 import OperationMode, State402
+from hilctl_drivers.common import frame
 
 from hilctl.driver import (
     DecodeError,
@@ -133,16 +134,12 @@ def unpack_emcy(data: bytes) -> tuple[int, int]:
     return _EMCY.unpack_from(data)
 
 
-def _frame(arbitration_id: int, data: bytes) -> can.Message:
-    return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, dlc=len(data))
-
-
 def sync_frame() -> can.Message:
-    return _frame(SYNC_ID, b"")
+    return frame(SYNC_ID, b"")
 
 
 def nmt_frame(command: int, node_id: int) -> can.Message:
-    return _frame(NMT_ID, bytes((command, node_id)))
+    return frame(NMT_ID, bytes((command, node_id)))
 
 
 def error_register(code: int) -> int:

@@ -22,6 +22,7 @@ from hilctl_drivers.cia402.protocol import (
     MODES_OF_OPERATION_DISPLAY,
     RATED_TORQUE,
 )
+from hilctl_drivers.common import frame
 
 from hilctl.driver import DriverError
 
@@ -53,8 +54,7 @@ def consumer_ms(seconds: float) -> int:
 
 
 def heartbeat_frame(host_node_id: int) -> can.Message:
-    return can.Message(arbitration_id=HEARTBEAT_BASE + host_node_id, data=bytes((HEARTBEAT_OPERATIONAL,)),
-                       is_extended_id=False, dlc=1)
+    return frame(HEARTBEAT_BASE + host_node_id, bytes((HEARTBEAT_OPERATIONAL,)))
 
 
 def _read(node: canopen.RemoteNode, index: int, sub: int | None = None) -> Any:
