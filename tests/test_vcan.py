@@ -6,6 +6,11 @@ These run where vcan0 is up (a kernel with CAN: `pytest -m vcan`), and skip else
 QEMU VM booted with Debian's kernel, which has vcan (it sets HILCTL_REQUIRE_VCAN, so that nothing skips
 there unnoticed).
 
+Each `hilctl` command is a process of its own, forked from this one after it imported hilctl and loaded
+the kernels (tests/forked_hilctl.py): it runs hilctl's own main() with its arguments, environment and
+pipes, as the console script does, minus a fresh interpreter's start, which in the VM took most of a minute
+a command (modules read over the emulated machine's 9p file system, LLVM started for the kernels).
+
 Nothing here judges real-time performance. Inside the VM (software emulation) Python runs about 14×
 slower than on the host, and the host itself may be slow or busy, so every run uses a loop this machine
 sustains, derived from its speed when the module loads (GUEST_CYCLE_S, the time one reference cycle of
@@ -43,7 +48,6 @@ import signal
 import socket
 import struct
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -53,6 +57,7 @@ import mcap.reader
 import numpy as np
 import orjson
 import pytest
+from forked_hilctl import Forked, warm_up
 
 from hilctl import driver as drivers
 from hilctl.canrun import can_interfaces_available, make_driver
@@ -60,7 +65,6 @@ from hilctl.log_reader import read_log
 from hilctl.plants.can import RECEIVE_BUFFER_BYTES, open_bus
 from hilctl.profile import load_profile
 
-HILCTL = Path(sys.executable).with_name("hilctl")
 VCAN = "vcan0"
 RUNNER = "tests/vm/run-vcan-tests"
 REQUIRED = bool(os.environ.get("HILCTL_REQUIRE_VCAN"))
@@ -164,14 +168,19 @@ def _env() -> dict:
     return {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "250", "NO_COLOR": "1", "TERM": "dumb"}
 
 
+def hilctl(*args: str) -> Forked:
+    """A hilctl command in a process of its own, forked from this one with hilctl loaded (forked_hilctl:
+    in the VM a fresh interpreter takes most of a minute to start)."""
+    warm_up(("canbus", "canbus-cia402", "canbus-fd"))
+    return Forked(list(args), _env())
+
+
 class Emulator:
     """`hilctl emulate` in a process of its own, ready once it says it is serving."""
 
     def __init__(self, profile: str, *overrides: str):
         sets = [a for o in (*SLOW_ARM, *overrides) for a in ("--set", o)]
-        self.proc = subprocess.Popen([str(HILCTL), "emulate", "-p", profile, "--interface", "socketcan",
-                                      "--channel", VCAN, *sets], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     text=True, env=_env())
+        self.proc = hilctl("emulate", "-p", profile, "--interface", "socketcan", "--channel", VCAN, *sets)
         self.output = ""
         deadline = time.monotonic() + 180  # a cold start in the VM takes 10-20 s
         while "emulating" not in self.output:
@@ -216,15 +225,14 @@ class Emulator:
         self.kill()  # a no-op after stop(); on a failed test, nothing is left serving on vcan0
 
 
-def start_run(profile: str, log_dir: Path, duration: float) -> subprocess.Popen:
+def start_run(profile: str, log_dir: Path, duration: float) -> Forked:
     bring_up = BRING_UP[load_profile(profile).profile.driver.name]
     sets = [a for o in (*SLOW_LOOP, bring_up, f"log.dir={log_dir}") for a in ("--set", o)]
-    return subprocess.Popen([str(HILCTL), "run", "-p", profile, "--interface", "socketcan", "--channel", VCAN,
-                             "--yes", "--duration", str(duration), *sets],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+    return hilctl("run", "-p", profile, "--interface", "socketcan", "--channel", VCAN, "--yes", "--duration",
+                  str(duration), *sets)
 
 
-def finish(run: subprocess.Popen, timeout: float = 300) -> tuple[str, str]:
+def finish(run: Forked, timeout: float = 300) -> tuple[str, str]:
     try:
         return run.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -233,7 +241,7 @@ def finish(run: subprocess.Popen, timeout: float = 300) -> tuple[str, str]:
         raise AssertionError(f"hilctl run did not finish in {timeout} s\n{out}\n{err}") from None
 
 
-def wait_for_log(log_dir: Path, run: subprocess.Popen, timeout: float = 180) -> Path:
+def wait_for_log(log_dir: Path, run: Forked, timeout: float = 180) -> Path:
     """The run's log: it exists once the bus is open, its filters set, and the preflight passed."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -246,7 +254,7 @@ def wait_for_log(log_dir: Path, run: subprocess.Popen, timeout: float = 180) -> 
     raise AssertionError(f"no log in {log_dir} after {timeout} s")
 
 
-def wait_for_frames(ids: set[int], count: int, run: subprocess.Popen, timeout: float = 180) -> None:
+def wait_for_frames(ids: set[int], count: int, run: Forked, timeout: float = 180) -> None:
     """Until `count` frames with these IDs have passed on vcan0 (seen from a socket of the test's own)."""
     bus = can.Bus(interface="socketcan", channel=VCAN, ignore_config=True,
                   can_filters=[{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
@@ -460,6 +468,9 @@ class ShapedQueue:
         self._tc("qdisc", "add", "dev", VCAN, "parent", "1:1", "handle", "10:", "tbf", "rate", "100kbit",
                  "burst", "16", "latency", "1s")
         self._tc("qdisc", "add", "dev", VCAN, "parent", "10:1", "handle", "20:", "pfifo")
+        # The other band gets a queue of its own: with the device's (one frame), two senders at once (the
+        # host's register requests, the arm's six replies) overflowed it, and a reply was lost.
+        self._tc("qdisc", "add", "dev", VCAN, "parent", "1:2", "handle", "30:", "pfifo", "limit", "1000")
         match = "canid(" + " ".join(f"sff 0x{i:x}" for i in self.ids) + ")"
         self._tc("filter", "add", "dev", VCAN, "parent", "1:", "basic", "match", match, "flowid", "1:1")
         assert f"limit {self.txqueuelen}p" in self._tc("qdisc", "show", "dev", VCAN)
