@@ -65,6 +65,8 @@ from hilctl_drivers.mit_codec import (  # noqa: F401 - importable from here, as 
     pack_reply,
     refresh_request,
     special_frame,
+    torque_command,
+    torque_command_head,
     uint_to_float,
     unpack_command,
     unpack_reply,
@@ -102,6 +104,7 @@ class MitDriver(Driver):
         self.config = c = parse_params(params, n_joints)
         self._joint_by_reply_id = {rid: j for j, rid in enumerate(c.reply_ids)} if c.variant == "damiao" else {}
         self._joint_by_motor_id = {cid: j for j, cid in enumerate(c.command_ids)}
+        self._torque_heads = [torque_command_head(r) for r in c.ranges]
         # True between a successful bring-up and shut-down: a Damiao motor that then reports "disabled"
         # (e.g. after a brown-out reset) applies no torque, so decode reports it as a fault.
         self._running = False
@@ -129,8 +132,8 @@ class MitDriver(Driver):
     def cycle(self, tau: np.ndarray) -> CycleFrames:
         c = self.config
         tau = c.motor_torques(tau)  # last line of defence: a non-finite torque never reaches a motor
-        # Pure torque: kp = kd = 0 makes p and v irrelevant; pack_command clamps t to ±t_max.
-        frames = [frame(c.command_ids[j], pack_command(0.0, 0.0, 0.0, 0.0, tau[j], c.ranges[j]))
+        # Pure torque: kp = kd = 0 makes p and v irrelevant; the encoding clamps t to ±t_max.
+        frames = [frame(c.command_ids[j], torque_command(self._torque_heads[j], tau[j], c.ranges[j]))
                   for j in range(self.n)]
         return CycleFrames(frames, expected=self.n)
 

@@ -99,6 +99,20 @@ def pack_command(p: float, v: float, kp: float, kd: float, t: float, ranges: Ran
                   kdi >> 4, (kdi & 0xF) << 4 | ti >> 8, ti & 0xFF))
 
 
+def torque_command_head(ranges: Ranges) -> bytes:
+    """The first 7 bytes of pack_command(0, 0, 0, 0, t, ranges) but for T's top nibble (byte 6's low
+    bits): for a pure torque command they do not depend on t (torque_command)."""
+    zero = pack_command(0.0, 0.0, 0.0, 0.0, 0.0, ranges)
+    return zero[:6] + bytes((zero[6] & 0xF0,))
+
+
+def torque_command(head: bytes, t: float, ranges: Ranges) -> bytes:
+    """pack_command(0, 0, 0, 0, t, ranges), given torque_command_head(ranges): a cycle's commands encode
+    one number each."""
+    ti = float_to_uint(t, -ranges.t_max, ranges.t_max, 12)
+    return head[:6] + bytes((head[6] | ti >> 8, ti & 0xFF))
+
+
 def unpack_command(data: bytes, ranges: Ranges) -> tuple[float, float, float, float, float]:
     """(p, v, kp, kd, t) of an 8-byte command frame."""
     if len(data) != 8:

@@ -63,13 +63,22 @@ class MitDevice(Device):
             return
         self.bank = damiao.RegisterBank(c.command_ids, c.reply_ids, c.ranges, bus_bitrate, motor_config)
         self._factory_watchdog_set = False
+        self._motors: list[tuple[Ranges, int, bool] | None] = [None] * self.n
 
-    def _ranges(self, j: int) -> Ranges:
+    def _motor(self, j: int) -> tuple[Ranges, int, bool]:
+        """Joint j's motor as its registers set it: the ranges it encodes with (PMAX, VMAX, TMAX), the ID
+        it answers on (MST_ID), whether it is in MIT mode. Read once, again after a register write: every
+        frame needs them, and the registers change only when written."""
         if self.bank is None:
-            return self.config.ranges[j]
-        b, r = self.bank, self.config.ranges[j]
-        return Ranges(float(b.value(j, damiao.PMAX)), float(b.value(j, damiao.VMAX)), float(b.value(j, damiao.TMAX)),
-                      r.kp_max, r.kd_max)
+            return self.config.ranges[j], self.config.reply_ids[0], True
+        motor = self._motors[j]
+        if motor is None:
+            b, r = self.bank, self.config.ranges[j]
+            ranges = Ranges(float(b.value(j, damiao.PMAX)), float(b.value(j, damiao.VMAX)),
+                            float(b.value(j, damiao.TMAX)), r.kp_max, r.kd_max)
+            motor = self._motors[j] = (ranges, int(b.value(j, damiao.MST_ID)),
+                                       b.value(j, damiao.CTRL_MODE) == damiao.MODE_MIT)
+        return motor
 
     def _register_access(self, j: int, data: bytes, arm: EmulatedArm) -> list[can.Message]:
         """A read, write or store on 0x7FF, answered on MST_ID like the firmware; TIMEOUT sets the watchdog."""
@@ -81,10 +90,11 @@ class MitDevice(Device):
             return []  # a register the emulation does not hold: no answer, as for an unknown RID
         if command == damiao.WRITE:
             regs[rid] = damiao.decode_value(rid, data[4:8])
+            self._motors[j] = None
             if rid == damiao.TIMEOUT:
                 _set_watchdog(arm, j, regs[rid] * damiao.TIMEOUT_UNIT_S)
         reply = data[:4] + damiao.encode_value(rid, regs[rid])
-        return [frame(int(self.bank.value(j, damiao.MST_ID)), reply)]
+        return [frame(self._motor(j)[1], reply)]
 
     def handle(self, msg: can.Message, arm: EmulatedArm) -> list[can.Message]:
         c = self.config
@@ -102,31 +112,32 @@ class MitDevice(Device):
             _feed(arm, j)
             if data[2] in (damiao.READ, damiao.WRITE, damiao.STORE):
                 return self._register_access(j, data, arm)
-            return [self._reply(j, arm, *arm.state(j))] if data[2] == DAMIAO_REFRESH else []
+            return [self._reply(j, arm, *arm.state(j), arm.fault(j))] if data[2] == DAMIAO_REFRESH else []
         j = self._joint_by_command_id.get(msg.arbitration_id)
         if j is None or len(data) != 8:
             return []
         _feed(arm, j)
-        if self.bank is not None and self.bank.value(j, damiao.CTRL_MODE) != damiao.MODE_MIT:
+        ranges, _, mit_mode = self._motor(j)
+        if not mit_mode:
             return []  # in another control mode an MIT frame is no command
 
         q, v, tau = arm.state(j)  # before this frame is applied
         special = data[7] if data[:7] == SPECIAL_PREFIX and data[7] in _SPECIALS[c.variant] else None
         if special == CLEAR_ERROR and hasattr(arm, "clear_fault"):
             arm.clear_fault(j)
-        faulted = arm.fault(j) is not None
-        if faulted or special == DISABLE:
+        fault = arm.fault(j)
+        if fault is not None or special == DISABLE:
             arm.set_torque(j, 0.0)  # a faulted motor drops out, like the hardware
             arm.set_enabled(j, False)
         elif special == ENABLE:
             arm.set_enabled(j, True)
-        reply = self._reply(j, arm, q, v, tau)
+        reply = self._reply(j, arm, q, v, tau, fault)
 
         if special == SET_ZERO:
             arm.zero_position(j)
-        elif special is None and not faulted and arm.enabled(j):
-            p_des, v_des, kp, kd, t_ff = unpack_command(data, self._ranges(j))
-            d, t_max = c.direction[j], self._ranges(j).t_max
+        elif special is None and fault is None and arm.enabled(j):
+            p_des, v_des, kp, kd, t_ff = unpack_command(data, ranges)
+            d, t_max = c.direction[j], ranges.t_max
             q_m, v_m = c.motor_position(j, q), d * v
             tau_m = min(max(kp * (p_des - q_m) + kd * (v_des - v_m) + t_ff, -t_max), t_max)
             arm.set_torque(j, d * tau_m)
@@ -138,18 +149,18 @@ class MitDevice(Device):
             ids.append(DAMIAO_REGISTER_ID)  # refresh requests (the preflight's probe)
         return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
 
-    def _reply(self, j: int, arm: EmulatedArm, q: float, v: float, tau: float) -> can.Message:
+    def _reply(self, j: int, arm: EmulatedArm, q: float, v: float, tau: float, fault: str | None) -> can.Message:
+        """The reply with state (q, v, tau) and the motor's `fault` (None: none), its mode as it is now."""
         c = self.config
         d, cid = c.direction[j], c.command_ids[j]
-        fault = arm.fault(j)
+        ranges, reply_id, _ = self._motor(j)
         if c.variant == "damiao":
             code = _fault_code(fault, "damiao") if fault else (0x1 if arm.enabled(j) else 0x0)
             temps = (self.temperatures_c, self.temperatures_c)
-            reply_id = int(self.bank.value(j, damiao.MST_ID))
         else:
             code = _fault_code(fault, "classic") if fault else 0
-            temps, reply_id = (self.temperatures_c,), c.reply_ids[0]
-        data = pack_reply(cid, c.motor_position(j, q), d * v, d * tau, self._ranges(j), c.variant,
+            temps = (self.temperatures_c,)
+        data = pack_reply(cid, c.motor_position(j, q), d * v, d * tau, ranges, c.variant,
                           code=code, temperatures=temps, dlc=c.reply_dlc)
         return frame(reply_id, data)
 

@@ -112,6 +112,16 @@ def beyond_range(draw, side: str):
 
 
 @fast(300)
+@given(r=ranges_st, t=st.floats(allow_nan=False, allow_infinity=True, width=64))
+@example(r=Ranges(12.5, 30.0, 10.0), t=10.0).via("the top end exactly")
+@example(r=Ranges(12.5, 30.0, 10.0), t=-10.0).via("the bottom end exactly")
+def test_a_pure_torque_command_from_its_head_is_pack_commands_frame(r, t):
+    """The host's cycle encodes only T (the rest of a pure torque command is fixed per motor): the bytes are
+    pack_command's, clamping included."""
+    assert mit.torque_command(mit.torque_command_head(r), t, r) == pack_command(0.0, 0.0, 0.0, 0.0, t, r)
+
+
+@fast(300)
 @given(case=in_range_commands())
 @example(case=(mit.DM_J4310, [12.5, -30.0, 500.0, 0.0, -10.0]))
 @example(case=(mit.DM_J4310, [0.0, 0.0, 0.0, 0.0, 1.0]))
