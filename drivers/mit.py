@@ -1,7 +1,7 @@
 """MIT-mode actuators (Damiao DM-J, CubeMars AK V1/V2, Mini Cheetah) driven in pure torque mode.
 
-Protocol facts are from the reference notes, docs/can-protocols.md §1 (frame layouts, truncating
-float↔uint mapping, special frames, IDs) and §3 (bus arithmetic). Two reply variants:
+Protocol facts: docs/can-protocols.md §1 (frames §1.1–§1.2, truncating float↔uint mapping §1.3, IDs §1.4,
+special frames §1.5, Damiao registers §1.6, CAN FD §1.8) and §3 (bus arithmetic). Two reply variants:
 
 - ``damiao``: 8-byte replies on a per-motor MST_ID, data[0] = ERR nibble (high) | ID[3:0] (low),
   then pos16, vel12, tau12, T_MOS, T_rotor. Routed by arbitration ID.

@@ -1,7 +1,7 @@
 """Property-based tests (hypothesis) of the MIT-mode and CiA 402 codecs: round trips within one LSB,
 clamping that never wraps, non-finite input refused, and decoders / the MIT emulator that never crash on
-random frames. Offline: no CAN bus is opened. Reference: can-protocols.md §1.3 (truncating mapping) and
-§2.2 (‰ of 0x6076, increments)."""
+random frames. Offline: no CAN bus is opened. Reference: docs/can-protocols.md §1.3 (truncating mapping)
+and §2.2 (‰ of 0x6076, increments)."""
 
 from __future__ import annotations
 

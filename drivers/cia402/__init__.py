@@ -1,8 +1,8 @@
 """CANopen CiA 402 servo drives in Cyclic Synchronous Torque mode (CST, mode 10), one drive per joint.
 
-Protocol facts are from the reference notes, can-protocols.md §2 (CiA 301 COB-IDs and PDO parameters,
-CiA 402 objects, the power state machine, the `canopen` library and its pitfalls) and §3 (bus
-arithmetic).
+Protocol facts: docs/can-protocols.md §2 (COB-IDs §2.1, objects and units §2.2, the power state machine
+§2.3, the PDO image and the cycle §2.4, the heartbeat watchdog §2.5, the `canopen` library and what
+hilctl works around §2.6) and §3 (bus arithmetic).
 
 Process image per drive, configured by `bring_up` with transmission type 1 (every SYNC):
 
