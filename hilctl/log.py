@@ -46,8 +46,11 @@ CHUNK_SIZE = 256 * 1024  # small chunks bound what a killed run loses: the chunk
 MAX_QUEUED = 60_000  # ~1 min at 1 kHz of backlog (~60 MB); past this a real-time run drops and counts
 # The writer thread's idle poll, which adds at most this to close(). A stepped simulation polls
 # seldom, for big blocks (fewer hand-overs of the interpreter); a real-time run often, so that the
-# writer's bursts stay short beside a loop with a deadline.
-POLL_S, POLL_LOSSLESS_S = 0.002, 0.02
+# writer's bursts stay short beside a loop with a deadline: the writer holds the interpreter for a whole
+# burst, and the loop, woken by its replies, waits behind it. At 1 kHz on CAN FD (14 records a cycle),
+# a 2 ms poll delayed that wake-up by p90 310-460 µs and 20-25 % of periods were missed; at 0.5 ms,
+# p90 50-220 µs and 1-3 % (a busy 2-core machine; bench/README.md).
+POLL_S, POLL_LOSSLESS_S = 0.0005, 0.02
 BLOCK = 1024  # most cycles encoded in one block
 
 
