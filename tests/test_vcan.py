@@ -407,7 +407,9 @@ def test_the_emulated_arm_killed_mid_run_is_a_safe_stop(tmp_path, profile):
 
     (path,) = tmp_path.glob("*.mcap")
     log = read_log(path)
-    assert log.complete and 10 <= len(log.k) < 60 * RATE_HZ
+    # Killed mid-run: the loop ran (the replies waited for include the bring-up's, most of them in a slow
+    # guest: 7 cycles had run under a one-core quota at 1 Hz), and stopped long before its 60 s.
+    assert log.complete and 1 <= len(log.k) < 60 * RATE_HZ
     fault, stop = (next(e for e in log.events if e["kind"] == kind) for kind in ("fault", "stop"))
     assert "no feedback from joint" in fault["reason"] and stop["reason"] == fault["reason"]
     logged = frames(path)
