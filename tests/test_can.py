@@ -21,6 +21,7 @@ import mcap.reader
 import numpy as np
 import orjson
 import pytest
+from cli_calls import HILCTL
 
 from hilctl.canrun import can_interfaces_available
 from hilctl.errors import ProfileError
@@ -29,7 +30,6 @@ from hilctl.log_reader import read_log
 from hilctl.profile import load_profile
 from hilctl.report import analyse
 
-HILCTL = Path(sys.executable).with_name("hilctl")
 DISABLE = bytes.fromhex("fffffffffffffffd")
 PERIOD = 1 / 400  # the CAN profiles' rate
 
