@@ -28,15 +28,25 @@ class _Commands(TyperGroup):
     """A bad option or value is one line and exit 2, as every other bad input of hilctl's (Typer would
     print the usage and a panel); `hilctl` alone still shows the help."""
 
+    def make_context(self, info_name, args, parent=None, **extra):
+        try:  # hilctl's own options (`hilctl --bogus`, `hilctl --version=3`)
+            return super().make_context(info_name, args, parent=parent, **extra)
+        except UsageError as exc:
+            raise _one_line(exc) from None
+
     def invoke(self, ctx):
-        try:
+        try:  # a command's options and arguments
             return super().invoke(ctx)
         except UsageError as exc:
-            if isinstance(exc, NoArgsIsHelpError):
-                raise
-            where = exc.ctx.command_path if exc.ctx is not None else "hilctl"
-            message = " ".join(exc.format_message().split()).replace("Value error, ", "")
-            raise HilctlError(plain(f"{message} (see {where} --help)")) from None
+            raise _one_line(exc) from None
+
+
+def _one_line(exc: UsageError) -> Exception:
+    if isinstance(exc, NoArgsIsHelpError):
+        return exc
+    where = exc.ctx.command_path if exc.ctx is not None else "hilctl"
+    message = " ".join(exc.format_message().split()).replace("Value error, ", "")
+    return HilctlError(plain(f"{message} (see {where} --help)"))
 
 
 app = typer.Typer(

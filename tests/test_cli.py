@@ -163,7 +163,9 @@ def test_an_unknown_name_is_one_line_naming_the_known_ones_and_exit_2(work, comm
     (["report", "x.mcap", "--band", "wide"], ["'--band'", "number", "hilctl report --help"]),
     (["run", "--frobnicate"], ["No such option: --frobnicate", "hilctl run --help"]),
     (["sweep", "--workers", "0"], ["'--workers'", "hilctl sweep --help"]),
-], ids=["not-a-number", "unknown-option", "out-of-range"])
+    (["--frobnicate"], ["No such option: --frobnicate", "hilctl --help"]),
+    (["--version=3"], ["'--version' does not take a value", "hilctl --help"]),
+], ids=["not-a-number", "unknown-option", "out-of-range", "unknown-top-level-option", "top-level-flag-with-value"])
 def test_any_bad_option_is_one_line_naming_it_and_exit_2(work, args, parts):
     """Not Typer's usage and panel: one line, the option, and where the help is."""
     call = hilctl(*args, cwd=work)
@@ -175,7 +177,10 @@ def test_any_bad_option_is_one_line_naming_it_and_exit_2(work, args, parts):
 def test_shell_completion_is_offered_and_completes_the_names(work):
     out = ok(hilctl("--help", cwd=work)).out
     assert "--install-completion" in out and "--show-completion" in out
-    script = ok(hilctl("--show-completion", "bash", cwd=work)).out
+    # Typer takes the shell from the parent process where it can (under `sh -c`: "Shell sh not supported")
+    # and then ignores the argument; without detection the argument names it.
+    script = ok(hilctl("--show-completion", "bash", cwd=work,
+                       env={"_TYPER_COMPLETE_TEST_DISABLE_SHELL_DETECTION": "1"})).out
     assert "_HILCTL_COMPLETE=complete_bash" in script and "complete " in script
     for command, option, names in NAMED_OPTIONS:
         words = ["hilctl", command, option, ""]
