@@ -11,7 +11,9 @@ Prints medians over --repeat runs of:
     control thread, the writer thread's share of the interpreter included; and the time of the
     write_cycle call itself (median, p99, max: it must never block);
   * the compute a hardware cycle needs (observer update, control law, supervision and shaping), per
-    cycle over a replayed run of the sim profile: median and p99.
+    cycle over a replayed run of the sim profile: median and p99;
+  * with --parts, where a simulated cycle's time goes: each call the loop makes, timed alone (min over
+    --repeat blocks of 5000 calls, the plant's state put back before each block).
 """
 
 from __future__ import annotations
@@ -92,11 +94,69 @@ def compute_per_cycle(log_dir: str) -> np.ndarray:
     return durations
 
 
+def parts_per_cycle(log_dir: str, repeat: int, calls: int = 5000) -> dict[str, float]:
+    """µs per call of each part of a simulated E-E-NFTSMC cycle, each timed alone (min over `repeat` blocks
+    of `calls` calls), on the state of a run 2 s in."""
+    lp = load_profile("sim", [f"log.dir={log_dir}", "duration_s=2"])
+    exp = Experiment(lp, "e-e-nftsmc")
+    log = read_log(exp.run().log_path)
+    exp = Experiment(lp, "e-e-nftsmc")
+    plant, parts = exp.plant, exp.parts
+    obs, ctrl, sup, shaper, traj, stats = (parts[k] for k in ("observer", "controller", "supervisor", "shaper",
+                                                              "trajectory", "stats"))
+    inertia_times = parts["inertia_times"]
+    y0, tau = log.fields["q_meas"][-1], log.fields["tau_applied"][-1]
+    plant.q[:], plant.v[:] = log.fields["q_true"][-1], log.fields["qd_true"][-1]
+    saved = plant.q.copy(), plant.v.copy(), plant.t
+    obs.reset(y0)
+    obs.update(y0, tau)
+    q_d, qd_d, qdd_d = traj.sample(1.9)
+    tau_c, e, _ = ctrl.compute(q_d, qd_d, qdd_d, obs.q, obs.qd, obs.a)
+
+    def restore():
+        plant.q[:], plant.v[:] = saved[0], saved[1]
+        plant.t = saved[2]
+        obs.reset(y0)
+
+    cases = {
+        "plant step (RK4 + measurement)": lambda: plant.exchange(tau),
+        "ground truth": plant.truth,
+        "observer update": lambda: obs.update(y0, tau),
+        "control law": lambda: ctrl.compute(q_d, qd_d, qdd_d, obs.q, obs.qd, obs.a),
+        "d_hat = M0·a_hat": lambda: inertia_times(obs.q, obs.a),
+        "reference": lambda: traj.sample(1.9),
+        "supervision + shaping": lambda: (sup.check(y0, obs.qd, e), shaper.shape(tau_c, y0, obs.qd)),
+        "statistics": lambda: stats.add(1.9, e, tau),
+    }
+    out = {}
+    perf = time.perf_counter
+    for name, fn in cases.items():
+        best = float("inf")
+        for _ in range(repeat):
+            restore()
+            t0 = perf()
+            for _ in range(calls):
+                fn()
+            best = min(best, (perf() - t0) / calls)
+        out[name] = best * 1e6
+    restore()
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=7)
+    parser.add_argument("--parts", action="store_true", help="only the time of each part of a cycle")
     args = parser.parse_args()
     us = 1e6
+    if args.parts:
+        with tempfile.TemporaryDirectory() as tmp:
+            loop_per_cycle(tmp, 1, "duration_s=0.1")
+            parts = parts_per_cycle(tmp, args.repeat)
+        for name, t in parts.items():
+            print(f"{name:32s} {t:6.2f} µs")
+        print(f"{'sum of the parts':32s} {sum(parts.values()):6.2f} µs")
+        return
     with tempfile.TemporaryDirectory() as tmp:
         loop_per_cycle(tmp, 1)  # compile (or load) the kernels once before timing anything
         help_s = wall([str(HILCTL), "--help"], args.repeat)

@@ -7,7 +7,9 @@ of observer.kalman.omega0 × 10 seeds, each point `--duration` simulated seconds
 measurement is a fresh sweep folder, timed around run_sweep (worker start-up included, interpreter
 start and planning not); timing.csv gives each point's wall and CPU time, so the cost of one cycle,
 and how much of the machine the workers had (CPU below wall: other processes took the cores).
-Also measures one run of the same point in this process, without workers, as the floor per cycle.
+Also measures one run of the same point in this process, without workers, as the floor per cycle,
+and (`--command`) the same sweep as a whole `hilctl sweep … --no-logs` command: interpreter start,
+imports, planning and worker start-up included, the figure issue 19 counts.
 Prints medians; the machine is shared and noisy.
 """
 
@@ -16,6 +18,8 @@ from __future__ import annotations
 import argparse
 import csv
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -52,6 +56,19 @@ def one_sweep(observer: str, duration: float, workers: int, backend: str) -> tup
     wall_cycle = statistics.median(float(r["wall_s"]) / c for r, c in zip(rows, cycles, strict=True)) * 1e6
     cpu_cycle = statistics.median(float(r["cpu_s"]) / c for r, c in zip(rows, cycles, strict=True)) * 1e6
     return outcome.simulated_s / wall, wall, wall_cycle, cpu_cycle
+
+
+def whole_command(observer: str, duration: float, workers: int) -> float:
+    """Simulated s per wall s of the same 100-point sweep as one `hilctl sweep` command."""
+    hilctl = Path(sys.executable).with_name("hilctl")
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [str(hilctl), "sweep", "-p", "sim", "--set", f"observer.kind={observer}", "--grid",
+               "observer.kalman.omega0=" + ",".join(str(w) for w in OMEGAS), "--seeds", "10", "--duration",
+               repr(duration), "--no-logs", "-j", str(workers), "--out", str(Path(tmp) / "sweep")]
+        start = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True)
+        wall = time.perf_counter() - start
+    return 100 * duration / wall
 
 
 def in_process(observer: str, duration: float) -> float:
@@ -102,7 +119,15 @@ def main() -> None:
     parser.add_argument("--workers", default="1,2")
     parser.add_argument("--observer", default="kf-eso")
     parser.add_argument("--backend", default="local", choices=("local", "dask"))
+    parser.add_argument("--command", action="store_true", help="only the whole `hilctl sweep` command")
     args = parser.parse_args()
+    if args.command:
+        for workers in (int(w) for w in args.workers.split(",")):
+            rates = [whole_command(args.observer, args.duration, workers) for _ in range(args.repeat)]
+            print(f"hilctl sweep --no-logs -j {workers} ({args.observer}, 100 × {args.duration:g} s): median "
+                  f"{statistics.median(rates):.1f} simulated s per wall s (min {min(rates):.1f}, "
+                  f"max {max(rates):.1f}), the whole command")
+        return
     floor = statistics.median(in_process(args.observer, args.duration) for _ in range(args.repeat))
     print(f"one point in this process ({args.observer}, {args.duration:g} s): {floor:.0f} µs per cycle "
           f"= {1e6 / floor / 1000:.1f} simulated s per wall s on one core")

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from hilctl import rigidbody
 from hilctl.jit import kernel
 
 
@@ -87,13 +88,22 @@ class Controller:
         self.model = model
         self.data = model.createData()
         self.friction = friction
+        # A serial revolute chain's RNEA is compiled (hilctl.rigidbody); any other model's is Pinocchio's.
+        try:
+            self.chain: rigidbody.SerialChain | None = rigidbody.SerialChain.of(model)
+        except rigidbody.UnsupportedModel:
+            self.chain = None
 
     def compute(self, q_d, qd_d, qdd_d, q_hat, qd_hat, a_hat) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(τ, e, s); s is zero for controllers without a sliding surface."""
         raise NotImplementedError
 
     def torque(self, q_hat, qd_hat, qdd_cmd):
-        tau = pin.rnea(self.model, self.data, q_hat, qd_hat, qdd_cmd)
+        if self.chain is not None:
+            tau = np.empty(self.chain.n)
+            rigidbody.rnea(self.chain.links, self.chain.base_acc, q_hat, qd_hat, qdd_cmd, tau)
+        else:
+            tau = pin.rnea(self.model, self.data, q_hat, qd_hat, qdd_cmd)
         if self.friction is not None:
             tau = tau + self.friction.torque(qd_hat)
         return tau
@@ -116,6 +126,14 @@ class Nftsmc(Controller):
         self._gains = np.array((sf.p1, sf.r1, sf.p2, sf.r2, sf.p3) + law)
 
     def compute(self, q_d, qd_d, qdd_d, q_hat, qd_hat, a_hat):
+        if self.chain is not None:  # the law and its RNEA in one compiled call
+            out = np.empty((4, q_d.size))
+            nftsmc_torque(self.chain.links, self.chain.base_acc, q_d, qd_d, qdd_d, q_hat, qd_hat, a_hat,
+                          self._gains, out)
+            e, s, _, tau = out
+            if self.friction is not None:
+                tau = tau + self.friction.torque(qd_hat)
+            return tau, e, s
         out = np.empty((3, q_d.size))
         nftsmc_command(q_d, qd_d, qdd_d, q_hat, qd_hat, a_hat, self._gains, out)
         e, s, qdd_cmd = out
@@ -141,6 +159,15 @@ def nftsmc_command(q_d, qd_d, qdd_d, q_hat, qd_hat, a_hat, gains, out):
             reach = epsilon * np.sign(s) + k * s
         out[0, j], out[1, j] = e, s
         out[2, j] = qdd_d[j] + (phi * ed + reach) / psi - a_hat[j]
+
+
+@kernel
+def nftsmc_torque(links, base_acc, q_d, qd_d, qdd_d, q_hat, qd_hat, a_hat, gains, out):
+    """out = (e, s, q̈_cmd, τ): `nftsmc_command`, then τ = RNEA0(q̂, q̂̇, q̈_cmd) (hilctl.rigidbody)."""
+    nftsmc_command(q_d, qd_d, qdd_d, q_hat, qd_hat, a_hat, gains, out)
+    Xs = np.empty((q_d.size, 6, 6))
+    rigidbody.forward_kinematics(links, q_hat, Xs)
+    rigidbody.rnea_at(links, base_acc, Xs, qd_hat, out[2], out[3])
 
 
 class ComputedTorquePD(Controller):

@@ -14,6 +14,8 @@ from typing import Protocol
 import numpy as np
 import pinocchio as pin
 
+from hilctl import rigidbody
+from hilctl import rigidbody_derivatives as derivatives
 from hilctl.jit import kernel
 
 
@@ -27,9 +29,20 @@ class Dynamics(Protocol):
         """(q̈, ∂q̈/∂q, ∂q̈/∂v) of the nominal forward dynamics."""
 
 
+def serial_chain(model: pin.Model) -> rigidbody.SerialChain | None:
+    """The model's compiled form (hilctl.rigidbody), or None where it is not a serial revolute chain:
+    then Pinocchio's algorithms serve it, called from Python."""
+    try:
+        return rigidbody.SerialChain.of(model)
+    except rigidbody.UnsupportedModel:
+        return None
+
+
 class NominalDynamics:
-    """The nominal arm's forward dynamics through Pinocchio (own Data); with `friction` (a
-    hilctl.model.JointFriction), q̈ = M0⁻¹(τ − n0 − τ_f(q̇))."""
+    """The nominal arm's forward dynamics (own Data); with `friction` (a hilctl.model.JointFriction),
+    q̈ = M0⁻¹(τ − n0 − τ_f(q̇)). `chain`: the compiled form of a serial revolute chain
+    (hilctl.rigidbody, held to Pinocchio by tests/test_rigidbody.py), None for any other model, which
+    Pinocchio's algorithms serve."""
 
     def __init__(self, model: pin.Model, friction=None):
         self.model = model
@@ -41,23 +54,47 @@ class NominalDynamics:
         self._weightless = pin.Model(model)
         self._weightless.gravity = pin.Motion.Zero()
         self._weightless_data = self._weightless.createData()
+        self.chain = serial_chain(model)
+        if self.chain is not None:
+            n = self.n
+            self._derivatives = (np.zeros(n), np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n)))
 
     def accel(self, q, v, tau):
         if self.friction is not None:
             tau = tau - self.friction.torque(v)
+        if self.chain is not None:
+            qdd = np.empty(self.n)
+            rigidbody.aba(self.chain.links, self.chain.base_acc, q, v, tau, qdd)
+            return qdd
         return pin.aba(self.model, self.data, q, v, tau)
 
     def accel_derivatives(self, q, v, tau):
-        if self.friction is None:
+        if self.friction is not None:
+            tau = tau - self.friction.torque(v)
+        if self.chain is not None:
+            ddq, ddq_dq, ddq_dv, minv = self._derivatives
+            derivatives.aba_derivatives(self.chain.links, self.chain.base_acc, q, v, tau, ddq, ddq_dq, ddq_dv, minv)
+        else:
             pin.computeABADerivatives(self.model, self.data, q, v, tau)
-            return self.data.ddq, self.data.ddq_dq, self.data.ddq_dv
-        pin.computeABADerivatives(self.model, self.data, q, v, tau - self.friction.torque(v))
-        # ∂q̈/∂q̇ gains −M0⁻¹·diag(∂τ_f/∂q̇); Pinocchio's Minv here is the whole matrix (∂q̈/∂τ).
-        return self.data.ddq, self.data.ddq_dq, self.data.ddq_dv - self.data.Minv * self.friction.slope(v)
+            ddq, ddq_dq, ddq_dv = self.data.ddq, self.data.ddq_dq, self.data.ddq_dv
+        if self.friction is None:
+            return ddq, ddq_dq, ddq_dv
+        # ∂q̈/∂q̇ gains −M0⁻¹·diag(∂τ_f/∂q̇); Minv here is the whole matrix (∂q̈/∂τ).
+        minv = self._derivatives[3] if self.chain is not None else self.data.Minv
+        return ddq, ddq_dq, ddq_dv - minv * self.friction.slope(v)
 
     def inertia_times(self, q, x):
-        """M0(q)·x."""
+        """M0(q)·x. Pinocchio's for every model: one call from Python either way (measured no faster
+        compiled), and one compiled kernel less to build on the first run."""
         return pin.rnea(self._weightless, self._weightless_data, q, self._zero, x)
+
+
+def _compiled_chain(dynamics) -> rigidbody.SerialChain | None:
+    """The chain an observer may hand its compiled update whole: a NominalDynamics of a serial chain
+    without friction (friction stays in Python, through `accel`/`accel_derivatives`)."""
+    if isinstance(dynamics, NominalDynamics) and dynamics.friction is None:
+        return dynamics.chain
+    return None
 
 
 def fal(x: np.ndarray, alpha: float, delta: float) -> np.ndarray:
@@ -124,8 +161,13 @@ class HanESO(Observer):
         self.dyn, self.dt = dynamics, dt
         self.beta = (3.0 * omega0, 3.0 * omega0**2, omega0**3)
         self.alpha1, self.alpha2, self.delta = alpha1, alpha2, delta
+        self.chain = _compiled_chain(dynamics)
 
     def update(self, y, tau_prev):
+        if self.chain is not None:
+            han_eso_update(self.chain.links, self.chain.base_acc, self.state, np.asarray(tau_prev, float),
+                           np.asarray(y, float), self.dt, *self.beta, self.alpha1, self.alpha2, self.delta)
+            return
         acc = self.dyn.accel(self.q, self.qd, tau_prev)
         han_eso_step(self.state, acc, np.asarray(y, float), self.dt, *self.beta, self.alpha1, self.alpha2, self.delta)
 
@@ -140,6 +182,14 @@ def han_eso_step(state, acc, y, dt, b1, b2, b3, alpha1, alpha2, delta):
         state[0, j] = q - dt * b1 * err
         state[1, j] += dt * qdd - dt * b2 * _fal(err, alpha1, delta)
         state[2, j] -= dt * b3 * _fal(err, alpha2, delta)
+
+
+@kernel
+def han_eso_update(links, base_acc, state, tau, y, dt, b1, b2, b3, alpha1, alpha2, delta):
+    """`han_eso_step` with the nominal q̈0 from hilctl.rigidbody's ABA: the whole update in one call."""
+    acc = np.empty(y.size)
+    rigidbody.aba(links, base_acc, state[0], state[1], tau, acc)
+    han_eso_step(state, acc, y, dt, b1, b2, b3, alpha1, alpha2, delta)
 
 
 @kernel
@@ -170,14 +220,37 @@ class EkfEso(Observer):
         self.Ft[2 * n:, :n] = 0.5 * dt * dt * np.eye(n)
         self.Ft[2 * n:, n:2 * n] = dt * np.eye(n)
         self._work = (np.zeros((3 * n, 3 * n)), np.zeros((3 * n, 3 * n)), np.zeros((n, 3 * n)), np.zeros((n, n)))
+        self.chain = _compiled_chain(dynamics)
 
     def reset(self, y0):
         super().reset(y0)
         self.P[:] = self.P0
 
     def update(self, y, tau_prev):
+        if self.chain is not None:
+            ekf_eso_update(self.chain.links, self.chain.base_acc, self.x, self.P, np.asarray(tau_prev, float),
+                           np.asarray(y, float), self.Q, self.r, self.dt, self.Ft, *self._work)
+            return
         acc, j_q, j_v = self.dyn.accel_derivatives(self.q, self.qd, tau_prev)
         ekf_step(self.x, self.P, acc, j_q, j_v, np.asarray(y, float), self.Q, self.r, self.dt, self.Ft, *self._work)
+
+
+@kernel
+def ekf_eso_update(links, base_acc, x, P, tau, y, Q, r, dt, Ft, FP, Pm, Kt, L):
+    """`ekf_step` with q̈0 and its Jacobians from hilctl.rigidbody_derivatives at the previous
+    estimate: the whole update in one call."""
+    n = y.size
+    acc = np.empty(n)
+    jac = np.empty((3, n, n))
+    # rigidbody_derivatives.aba_derivatives' four passes called here directly: one compiled module less to
+    # build on the first run.
+    mats, vecs, nn, b = np.empty((4, n + 1, 6, 6)), np.empty((13, n + 1, 6)), np.empty((3, n, n)), np.empty(n)
+    args = (links, base_acc, x[:n], x[n:2 * n], tau, acc, jac[0], jac[1], jac[2], mats, vecs, nn[0], b, nn[1], nn[2])
+    derivatives.forward(*args)
+    derivatives.backward(*args)
+    derivatives.solve(*args)
+    derivatives.brackets(*args)
+    ekf_step(x, P, acc, jac[0], jac[1], y, Q, r, dt, Ft, FP, Pm, Kt, L)
 
 
 @kernel
@@ -294,8 +367,13 @@ class KfEso(Observer):
         self.dyn, self.dt = dynamics, dt
         q3 = jerk_noise_q(jerk_density(omega0, measurement_std, dt), dt)
         self.gain = steady_state_gain(dt, q3, measurement_std**2)
+        self.chain = _compiled_chain(dynamics)
 
     def update(self, y, tau_prev):
+        if self.chain is not None:
+            kf_eso_update(self.chain.links, self.chain.base_acc, self.state, np.asarray(tau_prev, float),
+                          np.asarray(y, float), self.dt, self.gain)
+            return
         acc = self.dyn.accel(self.q, self.qd, tau_prev)
         kf_eso_step(self.state, acc, np.asarray(y, float), self.dt, self.gain)
 
@@ -311,3 +389,11 @@ def kf_eso_step(state, acc, y, dt, gain):
         state[0, j] = q + gain[0] * innovation
         state[1, j] = v + gain[1] * innovation
         state[2, j] += gain[2] * innovation
+
+
+@kernel
+def kf_eso_update(links, base_acc, state, tau, y, dt, gain):
+    """`kf_eso_step` with the nominal q̈0 from hilctl.rigidbody's ABA: the whole update in one call."""
+    acc = np.empty(y.size)
+    rigidbody.aba(links, base_acc, state[0], state[1], tau, acc)
+    kf_eso_step(state, acc, y, dt, gain)

@@ -520,7 +520,9 @@ from hilctl.plants.can import CanPlant
 from hilctl.plants.sim import SimPlant
 from hilctl.profile import load_profile
 
-kernels = (observers.ekf_step, controllers.nftsmc_command, safety.first_violation, safety.shape_torque,
+# The kernels a cycle of the shipped arms calls (a serial chain: the EKF-ESO and the law each one
+# compiled call with the dynamics inside, hilctl.rigidbody).
+kernels = (observers.ekf_eso_update, controllers.nftsmc_torque, safety.first_violation, safety.shape_torque,
            trajectory.sample_sine, stats.accumulate)
 for plant in (SimPlant, CanPlant):
     def start_and_look(self, start=plant.start):

@@ -109,3 +109,39 @@ def test_the_disturbance_torque_from_rnea_equals_the_mass_matrix_product(tmp_pat
         M = pin.crba(model, data, q)
         M = np.triu(M) + np.triu(M, 1).T
         np.testing.assert_allclose(dyn.inertia_times(q, a), M @ a, rtol=1e-10, atol=1e-12)
+
+
+STRATEGIES = ("nftsmc", "e-nftsmc", "e-e-nftsmc", "ctc-pd")
+
+
+def _logged(tmp_path, controller, *overrides):
+    result = run(tmp_path, controller, "duration_s=2", *overrides)
+    assert result.outcome.cycles == 2000 and not result.outcome.fault
+    return read_log(result.log_path)
+
+
+@pytest.mark.parametrize("controller", STRATEGIES)
+@pytest.mark.parametrize("overrides", [(), ("robot.urdf=arm6_dm", "robot.armature=0.02", "safety.torque_limit=40")],
+                         ids=["ur5", "arm6_dm"])
+def test_the_compiled_dynamics_give_the_pinocchio_loops_trajectories(tmp_path, monkeypatch, controller, overrides):
+    """Rule 1 of issue 19: the loop with hilctl.rigidbody's compiled dynamics (plant, observer, controller,
+    d̂, ground truth) against the same loop with Pinocchio's everywhere, as before (the fallback, forced by
+    refusing every model), 2 s of closed loop: every logged field within 1e-9 of the reference's.
+
+    Both compute the same dynamics in a different order of operations (a few ulps a call); the closed
+    loop carries that on without growing it: measured over 10 s on both arms and every strategy, q_true
+    within 1e-14 rad and every field within 7e-13 of its range (τ, d̂ and d_true the largest), so 1e-9
+    has three orders of magnitude of margin and still fails on any real difference in the dynamics."""
+    from hilctl import rigidbody
+
+    fast = _logged(tmp_path / "fast", controller, *overrides)
+
+    def refuse(model):
+        raise rigidbody.UnsupportedModel("forced: Pinocchio's path")
+
+    monkeypatch.setattr(rigidbody.SerialChain, "of", staticmethod(refuse))
+    reference = _logged(tmp_path / "reference", controller, *overrides)
+    assert set(fast.fields) == set(reference.fields)
+    for name, expected in reference.fields.items():
+        scale = max(1.0, float(np.max(np.abs(expected))))
+        np.testing.assert_allclose(fast.fields[name], expected, rtol=0, atol=1e-9 * scale, err_msg=name)

@@ -1,19 +1,27 @@
 """The simulated arm: the 'true' Pinocchio model with joint friction and an external disturbance,
-integrated with fixed-step RK4 under a zero-order hold on τ, measured with seeded noise."""
+integrated with fixed-step RK4 under a zero-order hold on τ, measured with seeded noise.
+
+A serial chain of revolute joints (both shipped arms) is integrated in compiled code, the dynamics
+hilctl.rigidbody's (held to Pinocchio's by tests/test_rigidbody.py): one call a period. Any other model
+(`rigidbody.UnsupportedModel`), or `compiled=False`, takes the same steps with Pinocchio's ABA called
+from Python, as before."""
 
 from __future__ import annotations
 
 import numpy as np
 import pinocchio as pin
 
+from hilctl import rigidbody
 from hilctl.disturbance import Disturbance
 from hilctl.jit import kernel
 from hilctl.model import Robot
 
 
 class SimPlant:
-    """State x = [q; q̇] (views `q`, `v`). The arithmetic between Pinocchio's ABA calls is compiled
-    (`rk4_stage`, `rk4_finish`); `accel` is the same dynamics in plain NumPy, for tests and reference."""
+    """State x = [q; q̇] (views `q`, `v`). A period is one compiled call (`rk4_periods`: the stages'
+    arithmetic, `rk4_stage` and `rk4_finish`, around hilctl.rigidbody's ABA) where the model is a serial
+    revolute chain, else the same kernels around Pinocchio's ABA (`compiled` says which); `accel` is the
+    same dynamics in plain NumPy and Pinocchio, for tests and reference."""
 
     has_truth = True
     torque_lag = 1  # measured_under is the command one cycle before (the one just held): see hilctl.replay
@@ -33,7 +41,10 @@ class SimPlant:
         rng: np.random.Generator,
         q0: np.ndarray,
         v0: np.ndarray,
+        compiled: bool | None = None,
     ):
+        """compiled: None, compiled dynamics where the model allows them (else Pinocchio's); False,
+        Pinocchio's always; True, compiled or UnsupportedModel."""
         n = robot.n
         self.model, self.data = robot.true, robot.true.createData()
         self.nominal, self.nominal_data = robot.nominal, robot.nominal.createData()
@@ -61,11 +72,29 @@ class SimPlant:
         # so that its check of the stale counts costs a cycle nothing).
         self.faults: dict[int, str] = {}
         self.stale_cycles = np.zeros(0, int)
+        self.compiled = False
+        self.dynamics = "pinocchio (compiled=False)"  # which dynamics integrate the arm, and why, for a reader
+        if compiled is not False:
+            try:
+                self._true_chain = rigidbody.SerialChain.of(self.model)
+                self._nominal_chain = rigidbody.SerialChain.of(self.nominal)
+                self.compiled, self.dynamics = True, "compiled (hilctl.rigidbody)"
+            except rigidbody.UnsupportedModel as exc:
+                if compiled:
+                    raise
+                self.dynamics = f"pinocchio ({exc})"
+        self._zero_noise = np.zeros(n)
         # Compile (or load) the integrator's kernels now, on a scratch copy: not in the first period of
         # an emulated arm that must answer a preflight, nor inside a run's first cycle.
         scratch = self._work.copy()
         rk4_stage(0, scratch[6], 0.0, scratch, self._terms, self._constants)
         rk4_finish(scratch[6], scratch, self._constants)
+        if self.compiled:
+            tc, nc = self._true_chain, self._nominal_chain
+            rk4_periods(tc.links, tc.base_acc, scratch[2].copy(), 1, 0.0, scratch, self._terms, self._constants,
+                        self._zero_noise, np.zeros(n))
+            sim_truth(tc.links, tc.base_acc, nc.links, nc.base_acc, 0.0, scratch, self._terms, self._constants,
+                      np.zeros((3, n)))
 
     def friction(self, v: np.ndarray) -> np.ndarray:
         # tanh instead of sign keeps the ODE smooth enough for a fixed-step integrator.
@@ -86,20 +115,25 @@ class SimPlant:
         rk4_finish(acc, self._work, self._constants)
         self.t += self.h
 
-    def measure(self) -> np.ndarray:
+    def _next_noise(self) -> np.ndarray:
         if self.noise_std > 0:
             if self._noise_at == len(self._noise):
                 self._noise = self.rng.normal(0.0, self.noise_std, (self.NOISE_BLOCK, self.q.size))
                 self._noise_at = 0
             noise = self._noise[self._noise_at]
             self._noise_at += 1
-            np.add(self.q, noise, out=self._y)
-        else:
-            self._y[:] = self.q
+            return noise
+        return self._zero_noise
+
+    def _quantize(self) -> np.ndarray:
         if self.quantization > 0:
             np.round(self._y / self.quantization, out=self._y)
             self._y *= self.quantization
         return self._y.copy()
+
+    def measure(self) -> np.ndarray:
+        np.add(self.q, self._next_noise(), out=self._y)  # + 0.0 without noise: q itself
+        return self._quantize()
 
     def start(self) -> np.ndarray:
         return self.measure()
@@ -111,6 +145,13 @@ class SimPlant:
 
     def exchange(self, tau: np.ndarray) -> np.ndarray:
         """Hold τ over one control period, then return the measurement at the period's end."""
+        if self.compiled:
+            chain = self._true_chain
+            self.t = rk4_periods(chain.links, chain.base_acc, tau, self.substeps, self.t, self._work, self._terms,
+                                 self._constants, self._next_noise(), self._y)
+            if self.quantization > 0:
+                return self._quantize()
+            return self._y.copy()
         self.tau[:] = tau
         for _ in range(self.substeps):
             self._rk4()
@@ -119,6 +160,11 @@ class SimPlant:
     def truth(self) -> np.ndarray:
         """Rows (q, q̇, d) now; d is the lumped disturbance in the nominal model's terms,
         d = M0(q)·q̈ + n0(q, q̇) − τ, with q̈ the true acceleration under the τ held last."""
+        if self.compiled:
+            tc, nc = self._true_chain, self._nominal_chain
+            sim_truth(tc.links, tc.base_acc, nc.links, nc.base_acc, self.t, self._work, self._terms,
+                      self._constants, self._truth)
+            return self._truth
         q, v, tau = self._stage_inputs(0, self._stages[3])
         qdd = pin.aba(self.model, self.data, q, v, tau)
         self._truth[:2] = self.x
@@ -169,3 +215,45 @@ def rk4_finish(last, work, constants):
         v4 = v + h * work[5, j]
         work[0, j] = work[0, j] + h / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4)
         work[1, j] = v + h / 6.0 * (work[3, j] + 2.0 * work[4, j] + 2.0 * work[5, j] + work[6, j])
+
+
+@kernel
+def rk4_periods(links, base_acc, tau, steps, t, work, terms, constants, noise, y):
+    """τ held (into work's τ row), `steps` RK4 steps of the arm (hilctl.rigidbody's ABA at each stage,
+    the same stage arithmetic as the Pinocchio path), then the measurement y = q + noise; returns the
+    time after them."""
+    h = constants[0]
+    n = work.shape[1]
+    for j in range(n):
+        work[2, j] = tau[j]
+    acc = np.empty(n)
+    Xs = np.empty((n, 6, 6))
+    ws = rigidbody.aba_workspace(n)
+    for _ in range(steps):
+        for stage in range(4):
+            rk4_stage(stage, acc, t, work, terms, constants)
+            rigidbody.forward_kinematics(links, work[7], Xs)
+            rigidbody.aba_at(links, base_acc, Xs, work[8], work[9], acc, ws)
+        rk4_finish(acc, work, constants)
+        t += h
+    for j in range(y.size):
+        y[j] = work[0, j] + noise[j]
+    return t
+
+
+@kernel
+def sim_truth(links, base_acc, nominal_links, nominal_base_acc, t, work, terms, constants, truth):
+    """Rows (q, q̇, d): d = RNEA0(q, q̇, q̈) − τ with q̈ the true arm's acceleration now, under the τ held."""
+    n = work.shape[1]
+    acc = np.empty(n)
+    Xs = np.empty((n, 6, 6))
+    for stage in range(1):  # stage 0, as a run-time integer: a literal 0 would compile rk4_stage once more
+        rk4_stage(stage, acc, t, work, terms, constants)
+    rigidbody.forward_kinematics(links, work[7], Xs)
+    rigidbody.aba_at(links, base_acc, Xs, work[8], work[9], acc, rigidbody.aba_workspace(n))
+    for j in range(n):
+        truth[0, j], truth[1, j] = work[0, j], work[1, j]
+    rigidbody.forward_kinematics(nominal_links, work[0], Xs)
+    rigidbody.rnea_at(nominal_links, nominal_base_acc, Xs, work[1], acc, truth[2])
+    for j in range(work.shape[1]):
+        truth[2, j] -= work[2, j]
