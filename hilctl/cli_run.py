@@ -90,7 +90,8 @@ def run(
         from hilctl.jit import cache_is_cold
 
         if cache_is_cold():
-            console.print("[dim]First run after installing: compiling the control kernels (≈ 10 s, once).[/dim]")
+            console.print("[dim]First run after installing: compiling the control kernels and the dynamics "
+                          "(≈ 30 s, once).[/dim]")
         stop_on(signal.SIGTERM, signal.SIGHUP)
         server = None if address is None else _serve_live(address, experiments, live_rate, live_wait)
     except BaseException:
