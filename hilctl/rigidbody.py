@@ -112,24 +112,15 @@ def rotation(links, i, qi, R):
 def _transform(links, i, qi, X):
     """X (6×6) = the motion transform from link i's parent's frame to link i's at joint angle qi."""
     row = links[i]
-    ux, uy, uz = row[AXIS], row[AXIS + 1], row[AXIS + 2]
-    c, s = np.cos(qi), np.sin(qi)
-    t = 1.0 - c
-    # Rodrigues: Rot(u, q) = c·I + s·û + (1 − c)·u·uᵀ
-    rq = np.empty((3, 3))
-    rq[0, 0], rq[0, 1], rq[0, 2] = c + t * ux * ux, t * ux * uy - s * uz, t * ux * uz + s * uy
-    rq[1, 0], rq[1, 1], rq[1, 2] = t * uy * ux + s * uz, c + t * uy * uy, t * uy * uz - s * ux
-    rq[2, 0], rq[2, 1], rq[2, 2] = t * uz * ux - s * uy, t * uz * uy + s * ux, c + t * uz * uz
+    R = np.empty((3, 3))
+    rotation(links, i, qi, R)
     px, py, pz = row[P0], row[P0 + 1], row[P0 + 2]
     for a in range(6):
         for b in range(6):
             X[a, b] = 0.0
     for a in range(3):
         for b in range(3):
-            # E[a, b] = R[b, a], R = R0·Rq
-            e = row[R0 + 3 * b] * rq[0, a] + row[R0 + 3 * b + 1] * rq[1, a] + row[R0 + 3 * b + 2] * rq[2, a]
-            X[a, b] = e
-            X[3 + a, 3 + b] = e
+            X[a, b] = X[3 + a, 3 + b] = R[b, a]  # E = Rᵀ
     # upper right: −E·p̂, p̂ = [[0, −pz, py], [pz, 0, −px], [−py, px, 0]]
     for a in range(3):
         e0, e1, e2 = X[a, 0], X[a, 1], X[a, 2]
