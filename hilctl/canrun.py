@@ -268,10 +268,13 @@ def emulator_bus(lp: LoadedProfile) -> tuple[str, str]:
 
 def start_emulator(lp: LoadedProfile, interface: str | None, channel: str | None, n: int) -> EmulatorProcess:
     """The emulated arm's process for `--emulate`, started, not yet waited for: on `interface` and
-    `channel` (default the profile's channel), or without an interface on the bus emulator_bus picks."""
+    `channel` (default the profile's channel), or without an interface on the bus emulator_bus picks
+    (its channel as it gives it: "" leaves a Unix socket's path to EmulatorProcess, in a private folder)."""
     if interface is None:
         interface, channel = emulator_bus(lp)
-    return EmulatorProcess(lp, interface, channel or lp.profile.bus.channel, n)
+    elif not channel:
+        channel = lp.profile.bus.channel
+    return EmulatorProcess(lp, interface, channel, n)
 
 
 @dataclass

@@ -5,6 +5,9 @@ Unix-socket interface), and a motor configured for the other format named, not w
 from __future__ import annotations
 
 import math
+import os
+import re
+from pathlib import Path
 
 import can
 import numpy as np
@@ -184,6 +187,11 @@ def test_the_emulated_arm_answers_in_fd_from_its_own_process(tmp_path):
     assert not result.outcome.fault, result.outcome.reason
     log = read_log(result.log_path)
     assert "emulated arm, process" in log.metadata["bus"]
+    # The socket is in a folder of the run's own (mode 0700, gone with the run), never the profile's
+    # channel name taken as a path in the working directory.
+    socket_path = re.search(r"hilctl-unix:(\S+)", log.metadata["bus"])[1]
+    assert os.path.isabs(socket_path) and Path(socket_path).parent.name.startswith("hilctl-can-")
+    assert not Path(socket_path).parent.exists()
     recorded = frames(result.log_path)
     assert {(f["dir"], f["fd"], f["brs"]) for f in recorded} == {("tx", True, True), ("rx", True, True)}
     assert result.replies.malformed == 0 and result.replies.received > 0
