@@ -116,6 +116,14 @@ def checkpoint() -> None:
         raise KeyboardInterrupt(interrupt_state["seen"])
 
 
+class InterruptNoted:
+    """A stop condition (threading.Event's is_set) for a loop that runs until Ctrl-C: set once an interrupt
+    has been noted, also one that Python could not raise (it landed in a finalizer, which swallows it)."""
+
+    def is_set(self) -> bool:
+        return interrupt_state["seen"] is not None
+
+
 def say_interrupted() -> None:
     if not interrupt_state["said"]:
         interrupt_state["said"] = True

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import signal
-import threading
 from pathlib import Path
 
 import typer
 from rich.table import Table
 
 from hilctl.cli_app import (
+    InterruptNoted,
     StrategyName,
     app,
     checkpoint,
@@ -260,7 +260,8 @@ def emulate(
         # What the motors do of themselves (watchdog set, enabled, disabled by their own watchdog), as it happens.
         served.arm.listeners.append(lambda text: console.print(plain(text), markup=False, highlight=False))
         served.arm.start()
-        serve(served.server, served.bus, threading.Event())
+        serve(served.server, served.bus, InterruptNoted())
+        checkpoint()  # a Ctrl-C that landed in a finalizer (serve's first collection) stopped serve: it ends here
     except KeyboardInterrupt:
         interrupt_state["seen"] = None  # the way this command ends
         console.print(f"stopped; handled {served.server.handled} frames, {served.server.errors} errors",

@@ -647,3 +647,24 @@ def test_a_ctrl_c_that_lands_in_a_callback_is_not_printed_and_stops_at_the_next_
         cli.interrupt_state["seen"] = None
     err = capfd.readouterr().err
     assert "Exception ignored" not in err and "Traceback" not in err, err
+
+
+def test_hilctl_emulate_stops_on_a_ctrl_c_that_a_finalizer_swallowed(tmp_path, monkeypatch):
+    """`hilctl emulate` serves until Ctrl-C. A SIGINT that lands in a finalizer (the serving loop starts
+    with a full collection) is noted but never raised: the loop still stops on it, and the command ends
+    as on any Ctrl-C ("stopped; handled …", exit 0), instead of serving on."""
+    import hilctl.emulator
+    from hilctl import cli
+
+    def serve_until_stopped(server, bus, stop, **_):
+        cli.interrupt_state["seen"] = "SIGINT"  # what _on_sigint notes before its raise is swallowed
+        for _ in range(1000):
+            if stop.is_set():
+                return
+            time.sleep(0.001)
+        raise AssertionError("serve was never told to stop")
+
+    monkeypatch.setattr(hilctl.emulator, "serve", serve_until_stopped)
+    call = invoke("emulate", "-p", "canbus", "--port", "0", cwd=tmp_path)
+    assert call.code == 0, call.err
+    assert "stopped; handled 0 frames, 0 errors" in call.out and "Traceback" not in call.err
