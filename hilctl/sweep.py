@@ -287,6 +287,13 @@ def _ignore_interrupts() -> None:
         pass
 
 
+def _quiet_teardown() -> None:
+    """Dask's own logs, in this process or a worker's, from now on only what is critical."""
+    import logging
+
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
+
+
 def _run_dask(tasks: list[Task], workers: int | None, address: str | None,
               record: Callable[[PointResult], None]) -> None:
     """Dask distributed: the scheduler at `address`, or a local cluster of worker processes."""
@@ -325,6 +332,14 @@ def _run_dask(tasks: list[Task], workers: int | None, address: str | None,
             client.cancel(futures)
             raise
     finally:
+        if cluster is not None:
+            # Shutting down, a worker's heartbeat can reach the scheduler just as it closes and be logged as
+            # an ERROR with a traceback: no point's failure (those come back as results), only teardown.
+            try:
+                client.run(_quiet_teardown)
+            except Exception:  # noqa: BLE001 - a worker already gone has nothing left to say
+                pass
+            _quiet_teardown()
         client.close()
         if cluster is not None:
             cluster.close()
