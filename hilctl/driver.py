@@ -265,6 +265,12 @@ class Device(abc.ABC):
     def handle(self, msg: can.Message, arm: EmulatedArm) -> list[can.Message]:
         """Apply one received frame to the emulated arm and return the replies the hardware would send."""
 
+    def handle_burst(self, msgs: list[can.Message], arm: EmulatedArm) -> list[can.Message] | None:
+        """The frames that arrived together, answered at once where that comes out exactly as `handle`
+        frame by frame would (a device's fast form of its common case); None: handle them one by one.
+        Default: None."""
+        return None
+
     def request_filters(self) -> list[dict] | None:
         """python-can filters that pass every frame this device answers (None: every frame). The
         emulator's bus is opened with them, so on SocketCAN the kernel drops the rest."""

@@ -115,6 +115,22 @@ class EmulatedArm:
         """The motor heard the host (a command frame; a CiA 402 drive: the host's heartbeat)."""
         self._last_command[joint] = self.clock()
 
+    def burst_view(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """Every joint's (q, v, tau, enabled) now, q in the motors' zero: what a burst of commands is
+        answered with at once (Device.handle_burst). None while a motor fault is injected or a watchdog has
+        tripped: what fault() says of each joint then matters, frame by frame."""
+        with self._lock:
+            if self.faults.motor_fault or self._trips:
+                return None
+            return self.plant.q - self._zero, self.plant.v.copy(), self._tau.copy(), self._enabled.copy()
+
+    def apply_burst(self, heard: np.ndarray, torques: np.ndarray) -> None:
+        """A burst of commands applied: the motors of `heard` had their watchdog fed, and every joint's
+        torque is now `torques` (set_torque's, for enabled joints: burst_view has it that none is faulted)."""
+        with self._lock:
+            self._last_command[heard] = self.clock()
+            self._tau[:] = torques
+
     def set_watchdog(self, joint: int, seconds: float | None) -> None:
         """The motor's own watchdog as the host set it (None or 0: none)."""
         with self._lock:
@@ -289,6 +305,23 @@ class EmulatorServer:
         except Exception:  # noqa: BLE001 - an emulator that dies on one frame is no emulator
             self.errors += 1
 
+    def receive_burst(self, msgs: list[can.Message]) -> None:
+        """Frames that arrived together (a cycle's commands), answered at once where the device has a
+        fast form for them (Device.handle_burst), else one by one, as `receive`."""
+        replies = None
+        if len(msgs) > 1 and self.network is None:
+            try:
+                replies = self.device.handle_burst(msgs, self.arm)
+            except Exception:  # noqa: BLE001 - as in receive: the frames are then handled one by one
+                replies = None
+        if replies is None:
+            for msg in msgs:
+                self.receive(msg)
+            return
+        for reply in replies:
+            self.send(reply)
+        self.handled += len(msgs)
+
     def send(self, msg: can.Message) -> None:
         if self.arm.joint_reply_faults():  # which joint a reply is of matters only to these
             joint = self._joint_of(msg)
@@ -341,9 +374,11 @@ def serve(server: EmulatorServer, bus: can.BusABC, stop: threading.Event, idle_s
         wake = min(arm.next_step_at(), server.next_due())
         msg = bus.recv(timeout=min(max(0.0, wake - arm.clock()), idle_s))
         if msg is not None:
+            burst = []
             while msg is not None:  # a cycle's commands are answered together, the physics after them
-                server.receive(msg)
+                burst.append(msg)
                 msg = bus.recv(timeout=0.0)
+            server.receive_burst(burst)
             if answered is not None:
                 answered()
         now = arm.clock()
