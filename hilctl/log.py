@@ -52,6 +52,9 @@ MAX_QUEUED = 60_000  # ~1 min at 1 kHz of backlog (~60 MB); past this a real-tim
 # p90 50-220 µs and 1-3 % (a busy 2-core machine; bench/README.md).
 POLL_S, POLL_LOSSLESS_S = 0.0005, 0.02
 BLOCK = 1024  # most cycles encoded in one block
+# Fewer cycles than this go message by message: an array block's set-up (≈ 0.15 ms) is more than ten
+# cycles encoded one at a time, and a real-time writer at 1 kHz takes a cycle or two per wake-up.
+SMALL_BLOCK = 16
 
 
 class LogExists(LogError):
@@ -180,7 +183,15 @@ class RunLog:
                              values[at:at + BLOCK]))
 
     def _write_cycles(self, cycles: list) -> None:
-        """Consecutive cycles as one block: encoding and records in a few array operations."""
+        """Consecutive cycles as one block: encoding and records in a few array operations; a few of them
+        one by one (the same bytes: CycleLayout.encode_one)."""
+        if len(cycles) < SMALL_BLOCK:
+            start, encode = self.start_ns, self._layout.encode_one
+            self._writer.add_messages(self._cycle_ch, [log_time(start, t) for _, t, _ in cycles],
+                                      [encode(k, t, values) for k, t, values in cycles],
+                                      [k & 0xFFFFFFFF for k, _, _ in cycles])
+            self._written += len(cycles)
+            return
         k = np.fromiter((c[0] for c in cycles), np.int64, len(cycles))
         t = np.fromiter((c[1] for c in cycles), np.float64, len(cycles))
         self._write_block(k, t, np.stack([c[2] for c in cycles]))
@@ -193,38 +204,58 @@ class RunLog:
         self._writer.add_block(self._cycle_ch, ns.astype(np.uint64), payloads, (k & 0xFFFFFFFF).astype(np.uint32))
         self._written += len(k)
 
+    def _write_records(self, topic: str, records: list) -> None:
+        """Consecutive messages of one extra topic: (t, payload) each."""
+        channel, start = self._extra[topic], self.start_ns
+        first = channel[1] + 1
+        channel[1] += len(records)
+        times = [log_time(start, t) for t, _ in records]
+        self._writer.add_messages(channel[0], times, [orjson.dumps(payload) for _, payload in records],
+                                  [s & 0xFFFFFFFF for s in range(first, first + len(records))])
+
     def _run(self) -> None:
-        w, t, cycles = self._writer, 0.0, []
+        w, t = self._writer, 0.0
+        cycles: list = []  # consecutive cycles, written as one block
+        records: list = []  # consecutive messages of one extra topic, `topic`'s
+        topic = None
         item = ()
+
+        def flush() -> None:
+            nonlocal cycles, records
+            if cycles:
+                self._write_cycles(cycles)
+                cycles = []
+            if records:
+                self._write_records(topic, records)
+                records = []
+
         try:
             while (item := self._get()) is not None:
-                while item is not None:  # take what is queued; consecutive cycles go as one block
+                while item is not None:  # take what is queued; what comes in a row goes in one call
                     k, t, payload = item
                     if type(k) is int:
+                        if records:
+                            flush()
                         cycles.append(item)
+                    elif type(k) is str:
+                        if cycles or (records and k != topic):
+                            flush()
+                        topic = k
+                        records.append((t, payload))
                     else:
-                        if cycles:
-                            self._write_cycles(cycles)
-                            cycles = []
+                        flush()
                         if isinstance(k, np.ndarray):
                             self._write_block(k, t, payload)
                             t = float(t[-1]) if len(t) else 0.0
-                        elif k is None:
+                        else:  # None: an event
                             self._add_event(log_time(self.start_ns, t), payload)
-                        else:
-                            channel = self._extra[k]
-                            channel[1] += 1
-                            ns = log_time(self.start_ns, t)
-                            w.add_message(channel[0], ns, orjson.dumps(payload), ns, channel[1] & 0xFFFFFFFF)
-                    if len(cycles) >= BLOCK:
+                    if len(cycles) >= BLOCK or len(records) >= BLOCK:
                         break
                     try:
                         item = self._queue.get_nowait()
                     except queue.Empty:
                         break
-                if cycles:
-                    self._write_cycles(cycles)
-                    cycles = []
+                flush()
                 if item is None:
                     break
             if self.dropped:  # say so in the log itself, where the analysis will look

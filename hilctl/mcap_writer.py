@@ -120,6 +120,18 @@ class BlockWriter:
         self._chunk += data
         self._added(channel, 1, log_time, log_time)
 
+    def add_messages(self, channel: int, log_times: list[int], datas: list[bytes], sequences: list[int]) -> None:
+        """Messages of one channel, of any sizes; publish time = log time."""
+        if not datas:
+            return
+        index, chunk = self._index.setdefault(channel, []), self._chunk
+        pack, opcode = _MESSAGE_RECORD.pack, Opcode.MESSAGE
+        for log_time, data, sequence in zip(log_times, datas, sequences, strict=True):
+            index.append(_INDEX_RECORD.pack(log_time, len(chunk)))
+            chunk += pack(opcode, _MESSAGE_HEAD + len(data), channel, sequence, log_time, log_time)
+            chunk += data
+        self._added(channel, len(datas), min(log_times), max(log_times))
+
     def add_block(self, channel: int, log_times: np.ndarray, payloads: np.ndarray, sequences: np.ndarray) -> None:
         """Messages of one channel, payloads (B, size) uint8; publish time = log time."""
         count, size = payloads.shape

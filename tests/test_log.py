@@ -124,6 +124,22 @@ def test_round_trip_through_mcap_reader(tmp_path, truth):
     assert [e["kind"] for e in data.events] == ["start", "stop"]
 
 
+@pytest.mark.parametrize("small_block", [0, 10**9])  # every group as an array block; every cycle on its own
+def test_cycles_are_the_same_messages_however_the_writer_groups_them(tmp_path, monkeypatch, small_block):
+    """A real-time writer takes a cycle or two per wake-up and writes them message by message; a replay's
+    thousands go as array blocks. The messages (times, sequence numbers, bytes) are the same."""
+    def messages(path, log):  # times from the run's start: two runs start at two times
+        return sorted((m.log_time - log.start_ns, m.publish_time - log.start_ns, m.sequence, m.data)
+                      for _, _, m in mcap_messages(path)[1])
+
+    reference = tmp_path / "reference.mcap"
+    reference_log, _ = write_run(reference, 300, truth=True)
+    monkeypatch.setattr(hilctl.log, "SMALL_BLOCK", small_block)
+    path = tmp_path / "grouped.mcap"
+    log, _ = write_run(path, 300, truth=True)
+    assert messages(path, log) == messages(reference, reference_log)
+
+
 def test_non_finite_values_round_trip_exactly(tmp_path):
     path = tmp_path / "nan.mcap"
     with RunLog(path, N_JOINTS, False, {}) as log:

@@ -31,8 +31,13 @@ def written(chunk_size: int, blocks: int = 5, per_block: int = 37) -> tuple[byte
                      zip(range(seq, seq + per_block), times, strict=True)]
         seq += per_block
         event = b'{"b": %d}' % b
-        w.add_message(event_ch, 10**9 + b, event, 10**9 + b, b + 1)
-        expected.append(("/events", 10**9 + b, 10**9 + b, b + 1, event))
+        if b % 2:  # add_messages: any number of them, of any sizes, in one call
+            more = [event, b'{"b": %d, "again": true}' % b]
+            w.add_messages(event_ch, [10**9 + b, 10**9 + b], more, [b + 1, b + 101])
+            expected += [("/events", 10**9 + b, 10**9 + b, s, e) for s, e in zip((b + 1, b + 101), more, strict=True)]
+        else:
+            w.add_message(event_ch, 10**9 + b, event, 10**9 + b, b + 1)
+            expected.append(("/events", 10**9 + b, 10**9 + b, b + 1, event))
     w.finish()
     return out.getvalue(), expected
 
@@ -54,7 +59,7 @@ def test_mcap_reader_reads_every_message_back_in_order(chunk_size):
 
 def test_message_indexes_point_at_their_messages():
     """Each MessageIndex entry's offset lands on a Message record of that channel with that log time."""
-    data, _ = written(chunk_size=256)
+    data, expected = written(chunk_size=256)
     records = list(StreamReader(io.BytesIO(data), skip_magic=False, emit_chunks=True).records)
     assert isinstance(records[-1], Footer) and any(isinstance(r, DataEnd) for r in records)
     checked = 0
@@ -72,4 +77,4 @@ def test_message_indexes_point_at_their_messages():
                 assert int.from_bytes(body[offset + 15:offset + 23], "little") == log_time
                 checked += 1
             j += 1
-    assert checked == 5 * 37 + 5
+    assert checked == len(expected) == 5 * 37 + 5 + 2  # blocks of 37, five events and two more
