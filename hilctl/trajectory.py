@@ -44,6 +44,7 @@ class BlendFromPose:
     def __init__(self, inner, blend_s: float, relative: bool = False):
         self.inner, self.blend_s, self.relative = inner, blend_s, relative
         self.q0: np.ndarray | None = None
+        blend_rows(np.zeros((3, 1)), np.zeros(1), 0.0, 0.0, 0.0)  # compiled (or loaded) now, not in cycle 1
 
     def start_from(self, q0: np.ndarray) -> None:
         """relative: the reference's offset is taken from the measured pose, so the arm moves around
@@ -52,14 +53,28 @@ class BlendFromPose:
         if self.relative:
             self.inner.offset = self.inner.offset + self.q0
 
-    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        q, qd, qdd = self.inner.sample(t)
+    def sample(self, t: float) -> np.ndarray:
+        """Rows q_d, q̇_d, q̈_d."""
+        inner = self.inner.sample(t)
         if self.q0 is None or t >= self.blend_s:
-            return q, qd, qdd
+            return inner
         T = self.blend_s
         x = max(t, 0.0) / T
         s = x**3 * (10 - 15 * x + 6 * x * x)
         ds = 30 * x * x * (1 - x) ** 2 / T
         dds = 60 * x * (1 - x) * (1 - 2 * x) / T**2
-        gap = q - self.q0
-        return self.q0 + s * gap, ds * gap + s * qd, dds * gap + 2 * ds * qd + s * qdd
+        out = np.array(inner, dtype=float)  # the inner reference's own arrays are left as they are
+        blend_rows(out, self.q0, s, ds, dds)
+        return out
+
+
+@kernel
+def blend_rows(out, q0, s, ds, dds):
+    """out (rows q, q̇, q̈ of the inner reference) becomes the blend's: gap = q − q0, q0 + s·gap,
+    ṡ·gap + s·q̇, s̈·gap + 2ṡ·q̇ + s·q̈ (a cycle's 6-vectors: one call instead of a dozen NumPy ones)."""
+    for j in range(out.shape[1]):
+        gap = out[0, j] - q0[j]
+        qd, qdd = out[1, j], out[2, j]
+        out[0, j] = q0[j] + s * gap
+        out[1, j] = ds * gap + s * qd
+        out[2, j] = dds * gap + 2 * ds * qd + s * qdd

@@ -14,7 +14,7 @@ from hilctl import controllers as ctl
 from hilctl import observers as obs
 from hilctl.disturbance import paper
 from hilctl.model import load_urdf, urdf_path
-from hilctl.trajectory import Sine
+from hilctl.trajectory import BlendFromPose, Sine
 
 # The paper's parameter set, plus a second, unrelated one so no identity holds by coincidence.
 SURFACES = [
@@ -511,3 +511,33 @@ def test_sine_derivatives_match_central_differences():
         _, qd, qdd = traj.sample(t)
         np.testing.assert_allclose((q_p - q_m) / (2 * h), qd, rtol=0, atol=1e-7)
         np.testing.assert_allclose((qd_p - qd_m) / (2 * h), qdd, rtol=0, atol=1e-7)
+
+
+def test_the_blend_from_the_measured_pose_starts_still_ends_on_the_reference_and_is_smooth():
+    """BlendFromPose: at t = 0 the measured pose at rest (s = ṡ = s̈ = 0), from blend_s on the inner
+    reference itself, and in between q̇_d, q̈_d the derivatives of q_d, q̇_d (central differences as above:
+    the quintic's third derivative is ≤ 60/T³ · |gap| ≈ 10 here, truncation ≤ 2e-9). It also matches the
+    NumPy form of the blend exactly (the kernel does the same operations in the same order)."""
+    sine = dict(amplitude=[1.0, 0.5, 1.5], omega=[1.0, 3.0, 0.7], phase=[0.0, 0.4, -1.1], offset=[0.2, 0.0, -0.5])
+    inner, T, q0 = Sine(**sine), 1.5, np.array([0.9, -0.3, 0.4])
+    traj = BlendFromPose(Sine(**sine), T)
+    traj.start_from(q0)
+    q, qd, qdd = traj.sample(0.0)
+    np.testing.assert_array_equal(q, q0)
+    assert not qd.any() and not qdd.any()
+    for t in (T, T + 0.3):
+        np.testing.assert_array_equal(traj.sample(t), inner.sample(t))
+    h = 1e-5
+    for t in (0.2, 0.75, 1.3):
+        (q_m, qd_m, _), (q_p, qd_p, _) = traj.sample(t - h), traj.sample(t + h)
+        q, qd, qdd = traj.sample(t)
+        np.testing.assert_allclose((q_p - q_m) / (2 * h), qd, rtol=0, atol=1e-7)
+        np.testing.assert_allclose((qd_p - qd_m) / (2 * h), qdd, rtol=0, atol=1e-7)
+        x = t / T
+        s, ds = x**3 * (10 - 15 * x + 6 * x * x), 30 * x * x * (1 - x) ** 2 / T
+        dds = 60 * x * (1 - x) * (1 - 2 * x) / T**2
+        iq, iqd, iqdd = inner.sample(t)
+        gap = iq - q0
+        for got, want in zip((q, qd, qdd), (q0 + s * gap, ds * gap + s * iqd, dds * gap + 2 * ds * iqd + s * iqdd),
+                             strict=True):
+            np.testing.assert_array_equal(got, want)

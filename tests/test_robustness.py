@@ -524,6 +524,8 @@ from hilctl.profile import load_profile
 # compiled call with the dynamics inside, hilctl.rigidbody).
 kernels = (observers.ekf_eso_update, controllers.nftsmc_torque, safety.first_violation, safety.shape_torque,
            trajectory.sample_sine, stats.accumulate)
+if sys.argv[1] != "sim":  # an arm on a bus starts with a blend from its measured pose
+    kernels += (trajectory.blend_rows,)
 for plant in (SimPlant, CanPlant):
     def start_and_look(self, start=plant.start):
         print("uncompiled at enable:", [k.__name__ for k in kernels if not k.signatures])
