@@ -41,7 +41,7 @@ from typing import Any
 
 import can
 import numpy as np
-from hilctl_drivers import damiao
+from hilctl_drivers import damiao, mit_burst
 from hilctl_drivers.common import frame
 from hilctl_drivers.mit_codec import (  # noqa: F401 - importable from here, as before the split
     AK_ERRORS,
@@ -104,7 +104,10 @@ class MitDriver(Driver):
         self.config = c = parse_params(params, n_joints)
         self._joint_by_reply_id = {rid: j for j, rid in enumerate(c.reply_ids)} if c.variant == "damiao" else {}
         self._joint_by_motor_id = {cid: j for j, cid in enumerate(c.command_ids)}
-        self._torque_heads = [torque_command_head(r) for r in c.ranges]
+        heads = b"".join(torque_command_head(r).ljust(8, b"\0") for r in c.ranges)
+        self._torque_heads = np.frombuffer(heads, np.uint8).reshape(n_joints, 8)
+        self._t_max = np.array([r.t_max for r in c.ranges])
+        mit_burst.warm()
         # True between a successful bring-up and shut-down: a Damiao motor that then reports "disabled"
         # (e.g. after a brown-out reset) applies no torque, so decode reports it as a fault.
         self._running = False
@@ -130,11 +133,13 @@ class MitDriver(Driver):
         return self._special(CLEAR_ERROR)
 
     def cycle(self, tau: np.ndarray) -> CycleFrames:
-        c = self.config
-        tau = c.motor_torques(tau)  # last line of defence: a non-finite torque never reaches a motor
+        # The last line of defence: a non-finite torque never reaches a motor.
+        motor = np.array(self.config.motor_torques(tau))
         # Pure torque: kp = kd = 0 makes p and v irrelevant; the encoding clamps t to ±t_max.
-        frames = [frame(c.command_ids[j], torque_command(self._torque_heads[j], tau[j], c.ranges[j]))
-                  for j in range(self.n)]
+        payloads = np.empty((self.n, 8), np.uint8)
+        mit_burst.torque_commands(motor, self._t_max, self._torque_heads, payloads)
+        raw = payloads.tobytes()
+        frames = [frame(cid, raw[8 * j:8 * j + 8]) for j, cid in enumerate(self.config.command_ids)]
         return CycleFrames(frames, expected=self.n)
 
     # -- replies

@@ -1,6 +1,11 @@
-"""A cycle's ordinary MIT commands answered in one compiled call: the emulated motors' hot path.
+"""A cycle's MIT frames in one compiled call each: the host's torque commands, and the emulated motors'
+answers to them.
 
-At 1 kHz the emulated arm answers six commands a millisecond. Frame by frame in Python (MitDevice.handle)
+torque_commands: the host's six commands of a cycle, pack_command(0, 0, 0, 0, t) for each motor (the
+bytes are torque_command's, clamping included; tests/test_codec_properties.py) in one call instead of
+≈ 4 µs of Python a frame.
+
+answer_burst: at 1 kHz the emulated arm answers six commands a millisecond. Frame by frame in Python (MitDevice.handle)
 that is ≈ 25 µs a frame, half of an exchange; here the decoding, the motors' PD-plus-feed-forward law
 and the replies' encoding of a whole burst are one kernel call. It computes what MitDevice.handle does
 for an ordinary command to an unfaulted motor in MIT mode, with the same floating-point operations in
@@ -32,6 +37,16 @@ def _to_uint(x, lo, hi, bits):
 @kernel
 def _to_float(u, lo, hi, bits):
     return u * (hi - lo) / ((1 << bits) - 1) + lo
+
+
+@kernel
+def torque_commands(tau, t_max, heads, out):
+    """out (n, 8): each motor's pure torque command for its (finite) torque tau, heads (n, 8) the
+    motors' torque_command_head bytes (7 of them)."""
+    for j in range(tau.shape[0]):
+        ti = _to_uint(tau[j], -t_max[j], t_max[j], 12)
+        out[j, :6] = heads[j, :6]
+        out[j, 6], out[j, 7] = heads[j, 6] | ti >> 8, ti & 0xFF
 
 
 @kernel
@@ -72,9 +87,10 @@ def answer_burst(commands, joints, q, v, tau, enabled, p_max, v_max, t_max, kp_m
 
 
 def warm() -> None:
-    """Load (or compile) the kernel now, not in the first cycle: called with arrays of the types a burst
-    passes (the commands and the reply templates read-only, as np.frombuffer makes them)."""
+    """Load (or compile) the kernels now, not in the first cycle: called with arrays of the types a cycle
+    passes (commands, heads and reply templates read-only, as np.frombuffer makes them)."""
     z, b = np.zeros(1), np.zeros(1, np.bool_)
     rows = np.frombuffer(bytes(8), np.uint8).reshape(1, 8)
+    torque_commands(z, z + 1.0, rows, np.zeros((1, 8), np.uint8))
     answer_burst(rows[:0], np.zeros(0, np.int64), z, z, z, b, z, z, z, z, z, z, z, rows, rows,
                  np.zeros((0, 8), np.uint8), np.zeros(1))

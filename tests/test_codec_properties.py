@@ -12,7 +12,7 @@ import can
 import numpy as np
 import pytest
 from canopen.profiles.p402 import State402
-from hilctl_drivers import cia402, mit
+from hilctl_drivers import cia402, mit, mit_burst
 from hilctl_drivers.mit import Ranges, float_to_uint, pack_command, pack_reply, unpack_command, unpack_reply
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
@@ -694,3 +694,17 @@ def test_mit_device_never_crashes_and_its_replies_decode(variant, data):
             check_decoded((joint, state_), N)
             if msg.arbitration_id in CMD_IDS:
                 assert joint == CMD_IDS.index(msg.arbitration_id)
+
+
+@fast(200)
+@given(ranges=st.lists(ranges_st, min_size=1, max_size=8), data=st.data())
+def test_a_cycles_torque_commands_in_one_call_are_torque_commands_frames(ranges, data):
+    """mit_burst.torque_commands (the host's cycle, compiled) against torque_command motor by motor, for
+    any finite torques, beyond either end of the range too."""
+    taus = data.draw(st.lists(st.floats(allow_nan=False, allow_infinity=False, width=64), min_size=len(ranges),
+                              max_size=len(ranges)))
+    heads = np.frombuffer(b"".join(mit.torque_command_head(r).ljust(8, b"\0") for r in ranges), np.uint8)
+    out = np.empty((len(ranges), 8), np.uint8)
+    mit_burst.torque_commands(np.array(taus), np.array([r.t_max for r in ranges]), heads.reshape(-1, 8), out)
+    assert [bytes(row) for row in out] == [mit.torque_command(mit.torque_command_head(r), t, r)
+                                          for r, t in zip(ranges, taus, strict=True)]
