@@ -241,13 +241,14 @@ def emulate(
     `--interface socketcan --channel vcan0`, on a virtual SocketCAN bus. Never on the real arm's bus: an
     emulated arm there would answer in its place."""
     from hilctl.canrun import ServedArm
-    from hilctl.emulator import serve
+    from hilctl.emulator import serve, settle_heap
     from hilctl.profile import load_profile
 
     lp = load_profile(profile, set_ or [])
     stop_on(signal.SIGTERM, signal.SIGHUP)
     served = ServedArm(lp, interface, channel or lp.profile.bus.channel, port=port)
     try:
+        settle_heap()  # before the arm says it is there: the collection takes a while, a frame must not wait
         console.print(plain(f"emulating the {lp.profile.driver.name} arm of profile {lp.source.stem} on "
                             f"{served.describe()} — Ctrl-C to stop"), markup=False, highlight=False)
         if interface == "socketcand":
@@ -261,7 +262,7 @@ def emulate(
         served.arm.listeners.append(lambda text: console.print(plain(text), markup=False, highlight=False))
         served.arm.start()
         serve(served.server, served.bus, InterruptNoted())
-        checkpoint()  # a Ctrl-C that landed in a finalizer (serve's first collection) stopped serve: it ends here
+        checkpoint()  # a Ctrl-C that landed in a finalizer (settle_heap's collection) stopped serve: it ends here
     except KeyboardInterrupt:
         interrupt_state["seen"] = None  # the way this command ends
         console.print(f"stopped; handled {served.server.handled} frames, {served.server.errors} errors",

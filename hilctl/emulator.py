@@ -358,18 +358,24 @@ class EmulatorServer:
             detach()
 
 
+def settle_heap() -> None:
+    """A full collection, and what is allocated by now (NumPy, Pinocchio, the compiled kernels: most of the
+    heap) never scanned again: a collection over it held replies back by ~10 ms, three cycles of silence
+    at 400 Hz. Called before the arm says it is ready, not as it starts serving: the collection takes
+    ≈ 0.15 s, and on a slow machine several times that, longer than a host waits for a register reply."""
+    gc.collect()
+    gc.freeze()
+
+
 def serve(server: EmulatorServer, bus: can.BusABC, stop: threading.Event, idle_s: float = 0.05,
           answered: Callable[[], None] | None = None) -> None:
     """Serve on a bus in real time until `stop`: one thread answers each frame as it arrives, sends held
-    replies when due, and integrates the physics between frames (the arm's clock is the wall clock).
+    replies when due, and integrates the physics between frames (the arm's clock is the wall clock). The
+    heap is the caller's to settle first (settle_heap).
     answered: called after each batch of frames is answered, before the replies leave (e.g. to publish
     the ground truth of the state the replies carry, once a cycle)."""
     arm = server.arm
     flush = getattr(bus, "flush_tx", lambda: None)  # a bus that queues what is sent (socketcand's server)
-    # What is allocated by now (NumPy, Pinocchio, the compiled kernels: most of the heap) is never scanned
-    # again: a full collection over it held replies back by ~10 ms, three cycles of silence at 400 Hz.
-    gc.collect()
-    gc.freeze()
     while not stop.is_set():
         wake = min(arm.next_step_at(), server.next_due())
         msg = bus.recv(timeout=min(max(0.0, wake - arm.clock()), idle_s))
@@ -395,6 +401,7 @@ class ServedThread:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=serve, args=(server, bus, self._stop), name="emulated-arm",
                                         daemon=True)
+        settle_heap()
         server.arm.start()
         self._thread.start()
 

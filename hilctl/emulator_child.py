@@ -12,7 +12,7 @@ import threading
 
 from hilctl.canrun import ServedArm
 from hilctl.clock import tune_for_realtime
-from hilctl.emulator import serve
+from hilctl.emulator import serve, settle_heap
 from hilctl.emulator_process import TruthBoard
 from hilctl.errors import HilctlError
 from hilctl.profile import LoadedProfile
@@ -60,6 +60,7 @@ def main(truth_fd: int) -> int:
     # physics steps, so it cannot starve anything.
     priority = lp.profile.realtime.priority
     tune_for_realtime(min(99, priority + 1) if priority else 0, None)
+    settle_heap()
     served.arm.start()
     answer({"ready": True, "interface": served.interface, "channel": served.channel,
             "host": served.host, "port": served.port})

@@ -235,8 +235,10 @@ def test_a_ctrl_c_while_the_log_is_created_leaves_a_whole_log(tmp_path, monkeypa
 def test_importing_hilctl_from_another_program_leaves_its_ctrl_c_alone():
     """Only the program itself (`hilctl`, `python -m hilctl`) takes Ctrl-C over while it starts; another
     `python -m` program that imports hilctl (pytest, a user's tool) keeps Python's KeyboardInterrupt."""
-    code = ("import signal, sys; sys.argv[0] = sys.argv[1]; import hilctl.cli; "
-            "print(signal.getsignal(signal.SIGINT) is signal.default_int_handler)")
+    # The program's Ctrl-C is Python's to begin with, whatever this one inherited (a job started in the
+    # background of a shell inherits SIGINT ignored).
+    code = ("import signal, sys; sys.argv[0] = sys.argv[1]; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "import hilctl.cli; print(signal.getsignal(signal.SIGINT) is signal.default_int_handler)")
     for argv0, kept in (("/x/site-packages/pytest/__main__.py", True), ("/x/bin/mytool", True),
                         ("/x/site-packages/hilctl/__main__.py", False), ("/x/bin/hilctl", False)):
         proc = subprocess.run([sys.executable, "-c", code, argv0], capture_output=True, text=True, timeout=60)

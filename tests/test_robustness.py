@@ -418,13 +418,16 @@ def test_a_ctrl_c_during_the_stop_sequence_waits_until_the_motors_are_disabled(t
         done.append(True)
 
     monkeypatch.setattr(exp.host, "shut_down", shut_down)
-    # Ctrl-C raises KeyboardInterrupt here whatever ran before in this process (conftest puts it back).
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    # Ctrl-C raises KeyboardInterrupt here whatever this process inherited or ran before (a job started in
+    # the background of a shell inherits SIGINT ignored); the test puts the handler back, as conftest asks.
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
     interrupted = False
     try:
         exp.run()
     except KeyboardInterrupt:
         interrupted = True
+    finally:
+        signal.signal(signal.SIGINT, before)
     assert done == [True], "the stop sequence did not reach the motors' shut-down"
     assert interrupted, "the Ctrl-C held during the stop sequence was not raised after it"
     assert not any(exp.session.arm.enabled(j) for j in range(N))
