@@ -340,8 +340,14 @@ def test_a_stopped_hilctl_run_resumes_into_the_stop_sequence(tmp_path):
     assert log.complete and "the loop stalled" in next(e for e in log.events if e["kind"] == "fault")["reason"]
     with open(path, "rb") as f:
         frames = [orjson.loads(m.data) for _, _, m in mcap.reader.make_reader(f).iter_messages(topics=["/can/frames"])]
-    # After the last logged cycle's own exchange (its frames come a fraction of a period after its time):
-    after = [f for f in frames if f["dir"] == "tx" and f["t"] > log.t[-1] + 0.5 / 100]
+    # What was sent after the freeze: the commands after their longest silence, the 2 s. (Not after the last
+    # logged cycle: a freeze inside a cycle's exchange makes the next one, the stall, logged at its own time
+    # after the freeze, and the stop sequence's frames follow within a few ms of it.)
+    tx = sorted((f for f in frames if f["dir"] == "tx"), key=lambda f: f["t"])
+    gaps = [b["t"] - a["t"] for a, b in zip(tx, tx[1:], strict=False)]
+    resumed = max(range(len(gaps)), key=gaps.__getitem__) + 1
+    assert gaps[resumed - 1] > 1.5, gaps[resumed - 1]
+    after = tx[resumed:]
     zero_torque, disable = "7fff7ff0000007ff", "fffffffffffffffd"
     assert {f["data"] for f in after} <= {zero_torque, disable}, after
     assert {f["id"] for f in after if f["data"] == disable} == {1, 2, 3, 4, 5, 6}
