@@ -9,7 +9,7 @@ answer_burst: at 1 kHz the emulated arm answers six commands a millisecond. Fram
 that is ≈ 25 µs a frame, half of an exchange; here the decoding, the motors' PD-plus-feed-forward law
 and the replies' encoding of a whole burst are one kernel call. It computes what MitDevice.handle does
 for an ordinary command to an unfaulted motor in MIT mode, with the same floating-point operations in
-the same order, so the replies are byte-identical and the torques bit-identical (tests/test_driver_mit.py
+the same order, so the replies are byte-identical and the torques bit-identical (tests/test_mit_burst.py
 holds it to handle). Anything else — special frames, register access, faults — stays frame by frame.
 """
 
