@@ -189,6 +189,29 @@ def test_the_emulated_motors_disable_themselves_when_commands_stop():
     assert arm.state(0)[2] == 0.0
 
 
+def test_the_emulated_arm_settles_its_heap_before_it_answers():
+    """The emulated arm's full collection (≈ 0.15 s, several times that on a slow machine: longer than the
+    host waits for its first register reply) is over before the arm answers a frame: ServedThread returns
+    with the heap collected and frozen (the child process says it is ready only after the same)."""
+    import gc
+
+    from hilctl.canrun import ServedArm
+    from hilctl.emulator import ServedThread
+
+    gc.unfreeze()
+    served = ServedArm(load_profile("canbus"), "virtual", f"settle-{os.getpid()}")
+    thread = None
+    try:
+        assert gc.get_freeze_count() == 0
+        thread = ServedThread(served.server, served.bus)
+        assert gc.get_freeze_count() > 0
+    finally:
+        if thread is not None:
+            thread.close()
+        served.close()
+        gc.unfreeze()
+
+
 # --- the emulated arm in its own process, on the wall clock ----------------------------------------------
 
 
