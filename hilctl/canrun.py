@@ -5,6 +5,7 @@ tidy closing."""
 from __future__ import annotations
 
 import itertools
+import math
 import os
 import time
 from collections.abc import Callable
@@ -16,7 +17,7 @@ import numpy as np
 
 from hilctl import driver as drivers
 from hilctl.builders import load_robot, make_plant
-from hilctl.emulator import EmulatedArm, EmulatorServer, InjectedFaults, ServedThread
+from hilctl.emulator import MAX_CATCH_UP_STEPS, EmulatedArm, EmulatorServer, InjectedFaults, ServedThread
 from hilctl.emulator_process import EmulatorProcess
 from hilctl.errors import HilctlError, ProfileError
 from hilctl.lockstep import LockstepBus, SteppedTime
@@ -171,8 +172,8 @@ class EmulatedCanPlant(CanPlant):
 
     has_truth = True
 
-    def __init__(self, driver, transport, reply_timeout_s, truth: Callable[[], tuple]):
-        super().__init__(driver, transport, reply_timeout_s)
+    def __init__(self, driver, transport, reply_timeout_s, truth: Callable[[], tuple], max_send_gap_s=math.inf):
+        super().__init__(driver, transport, reply_timeout_s, max_send_gap_s)
         self.truth = truth
 
 
@@ -201,7 +202,8 @@ class ServedArm:
             raise ProfileError(f"{lp.where('emulator.motor_config')}: {exc}") from None
         physics = make_plant(lp, robot, 1.0 / p.emulator.physics_rate_hz)
         # No watchdog until the host sets the motors' own, as real motors ship.
-        self.arm = EmulatedArm(physics, None, injected_faults(lp, robot.n), clock)
+        self.arm = EmulatedArm(physics, None, injected_faults(lp, robot.n), clock,
+                               None if interface is None else MAX_CATCH_UP_STEPS)
         self.bus = None
         if interface == "socketcand" and self.fd:
             raise BusError(f"cannot serve CAN FD over socketcand (python-can's client carries classic frames "
@@ -338,8 +340,11 @@ class CanSession:
         except BaseException:
             self.close()
             raise
-        self.plant = (CanPlant(host, self.transport, timeout) if truth is None
-                      else EmulatedCanPlant(host, self.transport, timeout, truth))
+        # Between two cycles' commands the loop's own stall check allows max_missed_periods and a period:
+        # one more period, so that the plant's check fires only on a stall that came after the loop's.
+        max_send_gap = (p.safety.max_missed_periods + 2) / p.rate_hz
+        self.plant = (CanPlant(host, self.transport, timeout, max_send_gap) if truth is None
+                      else EmulatedCanPlant(host, self.transport, timeout, truth, max_send_gap))
 
     @property
     def arm(self) -> EmulatedArm | None:

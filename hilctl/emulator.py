@@ -66,10 +66,13 @@ class EmulatedArm:
     it up to a time of its clock (the wall clock when served on a bus, a stepped one in lockstep)."""
 
     def __init__(self, plant: SimPlant, watchdog_s: float | None = None, faults: InjectedFaults | None = None,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, max_catch_up_steps: int | None = MAX_CATCH_UP_STEPS):
         """watchdog_s: every motor's watchdog as it leaves the factory (None: none, as real motors ship);
-        the device side changes it when the host sets the motor's own (set_watchdog)."""
+        the device side changes it when the host sets the motor's own (set_watchdog).
+        max_catch_up_steps: None on a stepped clock, which jumps on purpose (a lockstep host that skipped
+        periods): the arm then integrates every step of a jump, as a real arm moves through the host's stall."""
         self.plant = plant
+        self.max_catch_up_steps = max_catch_up_steps
         self.n = plant.q.shape[0]
         self.watchdog_s = np.full(self.n, np.inf if watchdog_s is None else float(watchdog_s))
         self.trips: list[WatchdogTrip] = []  # every watchdog expiry, in order
@@ -233,7 +236,7 @@ class EmulatedArm:
         bursting through them."""
         dt = self.plant.dt
         due = math.floor((now - self._t0) / dt + 1e-9)
-        if due - self._steps > MAX_CATCH_UP_STEPS:
+        if self.max_catch_up_steps is not None and due - self._steps > self.max_catch_up_steps:
             self._steps = due - 1
         if max_steps is not None:
             due = min(due, self._steps + max_steps)

@@ -90,7 +90,7 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
         log.event(0.0, "start", "run started", f"{parts.n_cycles} cycles")
         clock.start()
         while (k := clock.k) < parts.n_cycles:
-            cycle = k
+            periods, cycle = k - cycle, k  # more than one where a real-time clock skipped periods
             t = clock.now()
             t_read = perf()
             if realtime:
@@ -102,7 +102,7 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
             if k:
                 # The torque the measured state evolved under: the one just sent in simulation, the
                 # one before on a bus, whose replies carry the state from before the command they answer.
-                obs.update(y, plant.measured_under)
+                obs.update(y, plant.measured_under, periods)
             t_ctrl = perf()
             ref = traj.sample(t)
             q_d, qd_d, qdd_d = ref
@@ -181,7 +181,7 @@ def compile_kernels(observer: seams.Observer, trajectory: seams.Trajectory, cont
     happen before the bus is even opened, never in the first cycle of an arm holding itself up. The loop
     resets what this touches (the observer's estimate and covariance, the shaper's last torque)."""
     zero = np.zeros(n)
-    observer.update(zero, zero)
+    observer.update(zero, zero, 2)  # two periods: the path after skipped periods is loaded too
     q_d, qd_d, qdd_d = trajectory.sample(0.0)
     _, e, _ = controller.compute(q_d, qd_d, qdd_d, zero, zero, zero)
     try:

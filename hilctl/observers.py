@@ -3,6 +3,10 @@ last period, estimate q̂, q̂̇ and the lumped disturbance â (acceleration uni
 
 Every observer predicts with τ_{k-1} and then corrects with y_k, so the estimate returned at step k
 is the estimate *of* step k (a plain forward-Euler ESO would return step k+1 and bias q̂ by ≈ q̇·dt).
+A measurement that comes `periods` periods after the last one (a real-time loop that skipped periods,
+the motors holding τ_{k-1} meanwhile) is predicted over all of them, as a Kalman filter treats missing
+measurements: taken as one period's, the estimate would lag and the disturbance estimate absorb the
+difference, which on the arm drives the loop unstable after a few skips.
 The nominal dynamics q̈ = M0⁻¹(τ − n0) + a come from a `Dynamics` object, so the filters can be
 checked against textbook ones on linear systems.
 """
@@ -132,7 +136,8 @@ class Observer:
         self.qd[:] = 0.0
         self.a[:] = 0.0
 
-    def update(self, y: np.ndarray, tau_prev: np.ndarray) -> None:
+    def update(self, y: np.ndarray, tau_prev: np.ndarray, periods: int = 1) -> None:
+        """Take y, measured `periods` periods after the last update, all of them under tau_prev."""
         raise NotImplementedError
 
 
@@ -145,8 +150,8 @@ class FiniteDifference(Observer):
         super().__init__(n)
         self.dt = dt
 
-    def update(self, y, tau_prev):
-        self.qd[:] = (y - self.q) / self.dt
+    def update(self, y, tau_prev, periods=1):
+        self.qd[:] = (y - self.q) / (periods * self.dt)
         self.q[:] = y
 
 
@@ -163,13 +168,30 @@ class HanESO(Observer):
         self.alpha1, self.alpha2, self.delta = alpha1, alpha2, delta
         self.chain = _compiled_chain(dynamics)
 
-    def update(self, y, tau_prev):
+    def update(self, y, tau_prev, periods=1):
         if self.chain is not None:
             han_eso_update(self.chain.links, self.chain.base_acc, self.state, np.asarray(tau_prev, float),
-                           np.asarray(y, float), self.dt, *self.beta, self.alpha1, self.alpha2, self.delta)
+                           np.asarray(y, float), self.dt, *self.beta, self.alpha1, self.alpha2, self.delta,
+                           periods)
             return
+        coast_nominal(self.dyn, self.state, tau_prev, self.dt, periods)
         acc = self.dyn.accel(self.q, self.qd, tau_prev)
         han_eso_step(self.state, acc, np.asarray(y, float), self.dt, *self.beta, self.alpha1, self.alpha2, self.delta)
+
+
+@kernel
+def coast(state, acc, dt):
+    """A period's prediction without a measurement: q̂, q̂̇ under q̈0 + â, â held (the ESOs' predict step)."""
+    for j in range(acc.size):
+        qdd = acc[j] + state[2, j]
+        state[0, j] = state[0, j] + dt * state[1, j] + 0.5 * dt * dt * qdd  # the steps' order of operations
+        state[1, j] += dt * qdd
+
+
+def coast_nominal(dyn: Dynamics, state: np.ndarray, tau: np.ndarray, dt: float, periods: int) -> None:
+    """`coast` over all but the last of `periods`, q̈0 from `dyn` (a model the compiled chain does not take)."""
+    for _ in range(periods - 1):
+        coast(state, dyn.accel(state[0], state[1], tau), dt)
 
 
 @kernel
@@ -185,9 +207,13 @@ def han_eso_step(state, acc, y, dt, b1, b2, b3, alpha1, alpha2, delta):
 
 
 @kernel
-def han_eso_update(links, base_acc, state, tau, y, dt, b1, b2, b3, alpha1, alpha2, delta):
-    """`han_eso_step` with the nominal q̈0 from hilctl.rigidbody's ABA: the whole update in one call."""
+def han_eso_update(links, base_acc, state, tau, y, dt, b1, b2, b3, alpha1, alpha2, delta, periods):
+    """`han_eso_step` with the nominal q̈0 from hilctl.rigidbody's ABA, after coasting over the periods
+    without a measurement: the whole update in one call."""
     acc = np.empty(y.size)
+    for _ in range(periods - 1):
+        rigidbody.aba(links, base_acc, state[0], state[1], tau, acc)
+        coast(state, acc, dt)
     rigidbody.aba(links, base_acc, state[0], state[1], tau, acc)
     han_eso_step(state, acc, y, dt, b1, b2, b3, alpha1, alpha2, delta)
 
@@ -226,19 +252,25 @@ class EkfEso(Observer):
         super().reset(y0)
         self.P[:] = self.P0
 
-    def update(self, y, tau_prev):
+    def update(self, y, tau_prev, periods=1):
         if self.chain is not None:
             ekf_eso_update(self.chain.links, self.chain.base_acc, self.x, self.P, np.asarray(tau_prev, float),
-                           np.asarray(y, float), self.Q, self.r, self.dt, self.Ft, *self._work)
+                           np.asarray(y, float), self.Q, self.r, self.dt, self.Ft, *self._work, periods)
             return
+        FP, Pm = self._work[:2]
+        for _ in range(periods - 1):
+            acc, j_q, j_v = self.dyn.accel_derivatives(self.q, self.qd, tau_prev)
+            ekf_predict(self.x, self.P, acc, j_q, j_v, self.Q, self.dt, self.Ft, FP, Pm)
+            self.P[:] = Pm
         acc, j_q, j_v = self.dyn.accel_derivatives(self.q, self.qd, tau_prev)
         ekf_step(self.x, self.P, acc, j_q, j_v, np.asarray(y, float), self.Q, self.r, self.dt, self.Ft, *self._work)
 
 
 @kernel
-def ekf_eso_update(links, base_acc, x, P, tau, y, Q, r, dt, Ft, FP, Pm, Kt, L):
+def ekf_eso_update(links, base_acc, x, P, tau, y, Q, r, dt, Ft, FP, Pm, Kt, L, periods):
     """`ekf_step` with q̈0 and its Jacobians from hilctl.rigidbody_derivatives at the previous
-    estimate: the whole update in one call."""
+    estimate, after a prediction alone for each period without a measurement: the whole update in one
+    call."""
     n = y.size
     acc = np.empty(n)
     jac = np.empty((3, n, n))
@@ -246,22 +278,34 @@ def ekf_eso_update(links, base_acc, x, P, tau, y, Q, r, dt, Ft, FP, Pm, Kt, L):
     # build on the first run.
     mats, vecs, nn, b = np.empty((4, n + 1, 6, 6)), np.empty((13, n + 1, 6)), np.empty((3, n, n)), np.empty(n)
     args = (links, base_acc, x[:n], x[n:2 * n], tau, acc, jac[0], jac[1], jac[2], mats, vecs, nn[0], b, nn[1], nn[2])
-    derivatives.forward(*args)
-    derivatives.backward(*args)
-    derivatives.solve(*args)
-    derivatives.brackets(*args)
-    ekf_step(x, P, acc, jac[0], jac[1], y, Q, r, dt, Ft, FP, Pm, Kt, L)
+    for p in range(periods):
+        if p:
+            P[:, :] = Pm
+        derivatives.forward(*args)
+        derivatives.backward(*args)
+        derivatives.solve(*args)
+        derivatives.brackets(*args)
+        ekf_predict(x, P, acc, jac[0], jac[1], Q, dt, Ft, FP, Pm)
+    ekf_correct(x, P, y, r, FP, Pm, Kt, L)
 
 
 @kernel
 def ekf_step(x, P, acc, j_q, j_v, y, Q, r, dt, Ft, FP, Pm, Kt, L):
-    """One EKF-ESO step in place: predict x and P with f and its Jacobian F, correct with y.
+    """One EKF-ESO step in place: predict x and P with f and its Jacobian F (`ekf_predict`), correct with
+    y (`ekf_correct`)."""
+    ekf_predict(x, P, acc, j_q, j_v, Q, dt, Ft, FP, Pm)
+    ekf_correct(x, P, y, r, FP, Pm, Kt, L)
+
+
+@kernel
+def ekf_predict(x, P, acc, j_q, j_v, Q, dt, Ft, FP, Pm):
+    """The EKF-ESO's prediction in place: x ← f(x), Pm ← F P Fᵀ + Q (P itself is left as it was).
 
     f is the constant-acceleration step q⁺ = q + dt·q̇ + ½dt²(q̈0 + a), q̇⁺ = q̇ + dt(q̈0 + a), a⁺ = a, so
-    F = [[I + ½dt²J_q, dt·I + ½dt²J_v, ½dt²I], [dt·J_q, I + dt·J_v, dt·I], [0, 0, I]]. With H = [I 0 0]
-    and R = r·I, P Hᵀ is P's first n columns and every product with K is 3n×n×3n, not (3n)³.
+    F = [[I + ½dt²J_q, dt·I + ½dt²J_v, ½dt²I], [dt·J_q, I + dt·J_v, dt·I], [0, 0, I]].
     """
-    n, m = y.size, x.size
+    m = x.size
+    n = m // 3
     h = 0.5 * dt * dt
     for i in range(n):
         qdd = acc[i] + x[2 * n + i]
@@ -296,6 +340,13 @@ def ekf_step(x, P, acc, j_q, j_v, y, Q, r, dt, Ft, FP, Pm, Kt, L):
                 Pm[i, j] += f * Ft[k, j]
         for j in range(2 * n, m):
             Pm[i, j] = FP[i, j] + Q[i, j]
+
+
+@kernel
+def ekf_correct(x, P, y, r, FP, Pm, Kt, L):
+    """The EKF-ESO's correction in place, from the prior x and Pm = P⁻: x and P the posterior. With
+    H = [I 0 0] and R = r·I, P⁻Hᵀ is P⁻'s first n columns and every product with K is 3n×n×3n, not (3n)³."""
+    n, m = y.size, x.size
     # K = P⁻Hᵀ S⁻¹ with S = P⁻[:n, :n] + r·I = L·Lᵀ (Cholesky): solve S·K[c, :]ᵀ = P⁻[:n, c] for each c.
     for i in range(n):
         for j in range(i + 1):
@@ -369,11 +420,12 @@ class KfEso(Observer):
         self.gain = steady_state_gain(dt, q3, measurement_std**2)
         self.chain = _compiled_chain(dynamics)
 
-    def update(self, y, tau_prev):
+    def update(self, y, tau_prev, periods=1):
         if self.chain is not None:
             kf_eso_update(self.chain.links, self.chain.base_acc, self.state, np.asarray(tau_prev, float),
-                          np.asarray(y, float), self.dt, self.gain)
+                          np.asarray(y, float), self.dt, self.gain, periods)
             return
+        coast_nominal(self.dyn, self.state, tau_prev, self.dt, periods)
         acc = self.dyn.accel(self.q, self.qd, tau_prev)
         kf_eso_step(self.state, acc, np.asarray(y, float), self.dt, self.gain)
 
@@ -392,8 +444,12 @@ def kf_eso_step(state, acc, y, dt, gain):
 
 
 @kernel
-def kf_eso_update(links, base_acc, state, tau, y, dt, gain):
-    """`kf_eso_step` with the nominal q̈0 from hilctl.rigidbody's ABA: the whole update in one call."""
+def kf_eso_update(links, base_acc, state, tau, y, dt, gain, periods):
+    """`kf_eso_step` with the nominal q̈0 from hilctl.rigidbody's ABA, after coasting over the periods
+    without a measurement (the constant gain stays: the steady state's): the whole update in one call."""
     acc = np.empty(y.size)
+    for _ in range(periods - 1):
+        rigidbody.aba(links, base_acc, state[0], state[1], tau, acc)
+        coast(state, acc, dt)
     rigidbody.aba(links, base_acc, state[0], state[1], tau, acc)
     kf_eso_step(state, acc, y, dt, gain)

@@ -185,8 +185,9 @@ def replay_log(log: LogData, sets: list[str] = (), observer: str | None = None,
     obs.reset(y[0])
     est[0] = obs.state
     update = obs.update
+    periods = np.diff(log.k).tolist()  # more than one over a real-time run's skipped periods, as the loop's
     for i in range(1, N):
-        update(y[i], u[i])
+        update(y[i], u[i], periods[i - 1])
         est[i] = obs.state
     d_hat, e, s, tau_c = (np.empty((N, n)) for _ in range(4))
     compute = ctrl.compute

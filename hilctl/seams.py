@@ -54,7 +54,8 @@ class Observer(Protocol):
 
     def reset(self, y0: np.ndarray) -> None: ...
 
-    def update(self, y: np.ndarray, tau_prev: np.ndarray) -> None: ...
+    def update(self, y: np.ndarray, tau_prev: np.ndarray, periods: int = 1) -> None:
+        """y measured `periods` periods after the last update (a real-time loop's skips), under tau_prev."""
 
 
 class Controller(Protocol):

@@ -26,6 +26,7 @@ from cli_calls import HILCTL
 from hilctl.canrun import can_interfaces_available
 from hilctl.errors import ProfileError
 from hilctl.experiment import Experiment
+from hilctl.lockstep import LockstepClock
 from hilctl.log_reader import read_log
 from hilctl.profile import load_profile
 from hilctl.report import analyse
@@ -82,6 +83,63 @@ def test_the_emulated_arm_tracks_in_lockstep(tmp_path, profile):
     dirs = {f["dir"] for f in frames(result.log_path)}
     assert dirs == {"tx", "rx"} and log.frames >= 12 * len(log.k)
     assert log.metadata["driver"] == {"canbus": "mit", "canbus-cia402": "cia402"}[profile]
+
+
+class SkippingClock(LockstepClock):
+    """A lockstep clock that skips periods after the given cycles (counted from 0 as they run), as a
+    real-time clock does when the machine falls behind (the arm's physics follows the stepped time
+    through the skipped ones)."""
+
+    def __init__(self, dt, time, skips: dict[int, int]):
+        super().__init__(dt, time)
+        self.skips, self.cycles = skips, 0
+
+    def wait_next(self) -> None:
+        skip = self.skips.get(self.cycles, 0)
+        self.cycles += 1
+        self.k += skip
+        self.missed, self.missed_now = self.missed + skip, skip
+        super().wait_next()
+
+
+def test_skipped_periods_early_in_a_run_leave_the_tracking_as_it_was(tmp_path):
+    """Two or three periods skipped after each of cycles 3–10 (a slow machine's first cycles, at 100 Hz with
+    gains for 400 Hz): the motors hold their torque and the arm moves on meanwhile, and the observer
+    predicts across the skipped periods, so the run completes and tracks within 50 mrad, as without skips
+    (20 mrad measured without, 23 with these). An observer that took each measurement as one period's
+    (a velocity two to three times the arm's) drove the shoulder past its velocity limit within 13 cycles
+    of the same skips, on the wall clock as here."""
+    lp = load_profile("canbus", [f"log.dir={tmp_path}", "duration_s=2.0", *WALL_CLOCK])
+    experiment = Experiment(lp, "e-e-nftsmc", emulate="lockstep")
+    lockstep = experiment.parts["clock"]
+    skips = {k: 2 + k % 2 for k in range(3, 11)}
+    experiment.parts["clock"] = SkippingClock(lockstep.dt, lockstep.time, skips)
+    result = experiment.run()
+    assert not result.outcome.fault, result.outcome.reason
+    log = read_log(result.log_path)
+    assert len(log.k) == 200 - sum(skips.values()) and int(np.diff(log.k).max()) == 4
+    err = np.abs(log.fields["q_des"] - log.fields["q_true"])
+    assert np.all(err.max(axis=0) < 50e-3), err.max(axis=0)
+
+
+def test_a_command_computed_before_a_stall_is_never_sent_after_it(tmp_path):
+    """The loop checks for a stall when a cycle begins; one that strikes later in the cycle (a SIGSTOP, a
+    frozen machine) is caught by the plant just before the send. Here the stepped time jumps 1 s after
+    cycle 50 (a lockstep clock, which the loop's own check does not watch): the next exchange sends no
+    command, the run stops on the stall, and after the jump only zero torque and disable frames go out, to
+    every motor."""
+    lp = load_profile("canbus", [f"log.dir={tmp_path}", "duration_s=2.0", *WALL_CLOCK])
+    experiment = Experiment(lp, "e-e-nftsmc", emulate="lockstep")
+    lockstep = experiment.parts["clock"]
+    experiment.parts["clock"] = SkippingClock(lockstep.dt, lockstep.time, {50: 100})
+    result = experiment.run()
+    assert result.outcome.fault and "the loop stalled" in result.outcome.reason, result.outcome.reason
+    assert "not sent" in result.outcome.reason
+    tx = [f for f in frames(result.log_path) if f["dir"] == "tx"]
+    jumped = read_log(result.log_path).t[50] + 0.5
+    after = [f for f in tx if f["t"] > jumped]
+    assert after and {f["data"] for f in after} <= {"7fff7ff0000007ff", DISABLE.hex()}, after
+    assert disabled_ids(result.log_path) == {1, 2, 3, 4, 5, 6}
 
 
 def test_a_lockstep_run_is_the_same_run_every_time(tmp_path):
@@ -187,6 +245,35 @@ def test_the_emulated_motors_disable_themselves_when_commands_stop():
     arm.advance_to(time_())
     assert not arm.enabled(0) and arm.watchdog_trips == 1 and arm.fault(0) == "communication lost"
     assert arm.state(0)[2] == 0.0
+
+
+def test_an_arm_on_a_stepped_clock_moves_through_a_jump_one_on_the_wall_clock_skips_it():
+    """A lockstep host that skipped periods jumps the stepped time: the arm (max_catch_up_steps None)
+    integrates every physics step of the jump, as if it had been advanced step by step. On the wall clock
+    an arm that far behind is a stalled emulator: it skips to the clock and takes one step."""
+    from hilctl.builders import load_robot, make_plant
+    from hilctl.emulator import MAX_CATCH_UP_STEPS, EmulatedArm
+    from hilctl.lockstep import SteppedTime
+
+    lp = load_profile("canbus", [])
+    robot = load_robot(lp)
+
+    def arm_after(jumps: list[float], catch_up):
+        time_ = SteppedTime()
+        arm = EmulatedArm(make_plant(lp, robot, 1e-3), clock=time_, max_catch_up_steps=catch_up)
+        arm.start()
+        arm.set_enabled(1, True)
+        arm.set_torque(1, -2.0)
+        for t in jumps:
+            time_.advance_to(t)
+            arm.advance_to(time_())
+        return arm.state(1)
+
+    jump = (MAX_CATCH_UP_STEPS + 30) * 1e-3
+    stepwise = arm_after([k * 1e-3 for k in range(1, MAX_CATCH_UP_STEPS + 31)], MAX_CATCH_UP_STEPS)
+    assert arm_after([jump], None) == stepwise and abs(stepwise[1]) > 0.0
+    skipped = arm_after([jump], MAX_CATCH_UP_STEPS)
+    assert abs(skipped[1]) < abs(stepwise[1]) / 10  # one step's velocity, not fifty's
 
 
 def test_the_emulated_arm_settles_its_heap_before_it_answers():

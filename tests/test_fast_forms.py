@@ -61,9 +61,24 @@ def assert_close_to_range(got, ref, rel, what):
 # ---------------------------------------------------------------------------------------------------
 
 
-def plain_ekf_step(dyn, x, P, y, tau_prev, Q, R, dt):
-    """Textbook EKF: x⁻ = f(x), P⁻ = F P Fᵀ + Q, K = P⁻Hᵀ(H P⁻Hᵀ + R)⁻¹, Joseph-form covariance."""
-    n = y.size
+def measured_steps(skips: bool, steps: int = 400) -> list[tuple[int, int]]:
+    """(k, periods): the steps whose measurement the observer takes, and how many periods since the last
+    one. With skips, runs of one to three periods go unmeasured (a real-time loop that skipped them)."""
+    if not skips:
+        return [(k, 1) for k in range(1, steps + 1)]
+    out, last = [], 0
+    for k in range(1, steps + 1):
+        if k % 11 in (3, 7, 8) or k % 29 in (5, 6, 7):
+            continue
+        out.append((k, k - last))
+        last = k
+    assert max(m for _, m in out) >= 3
+    return out
+
+
+def plain_ekf_predict(dyn, x, P, tau_prev, Q, dt):
+    """Textbook EKF prediction alone (a period without a measurement): x⁻ = f(x), P⁻ = F P Fᵀ + Q."""
+    n = x.size // 3
     q, v, a = np.split(x, 3)
     acc, j_q, j_v = dyn.accel_derivatives(q, v, tau_prev)
     h = 0.5 * dt * dt
@@ -72,19 +87,27 @@ def plain_ekf_step(dyn, x, P, y, tau_prev, Q, R, dt):
     F = np.block([[eye + h * j_q, dt * eye + h * j_v, h * eye],
                   [dt * j_q, eye + dt * j_v, dt * eye],
                   [zero, zero, eye]])
+    return x, F @ P @ F.T + Q
+
+
+def plain_ekf_step(dyn, x, P, y, tau_prev, Q, R, dt):
+    """Textbook EKF: x⁻ = f(x), P⁻ = F P Fᵀ + Q, K = P⁻Hᵀ(H P⁻Hᵀ + R)⁻¹, Joseph-form covariance."""
+    n = y.size
+    x, P = plain_ekf_predict(dyn, x, P, tau_prev, Q, dt)
+    eye, zero = np.eye(n), np.zeros((n, n))
     H = np.hstack([eye, zero, zero])
-    P = F @ P @ F.T + Q
     K = np.linalg.solve(H @ P @ H.T + R, H @ P).T  # S symmetric: (S⁻¹ H P⁻)ᵀ = P⁻Hᵀ S⁻¹
     x = x + K @ (y - H @ x)
     IKH = np.eye(3 * n) - K @ H
     return x, IKH @ P @ IKH.T + K @ R @ K.T
 
 
-@pytest.mark.parametrize("omega0", [20.0, 100.0])
-def test_ekf_eso_equals_the_plain_numpy_ekf_on_the_ur5(robot, arm_signals, omega0):
+@pytest.mark.parametrize("omega0, skips", [(20.0, False), (100.0, False), (100.0, True)])
+def test_ekf_eso_equals_the_plain_numpy_ekf_on_the_ur5(robot, arm_signals, omega0, skips):
     """EkfEso (ekf_step: Fᵀ-ordered products, Cholesky gain, structured Joseph form) against the plain
     EKF above on the UR5 nominal model, 400 steps of a noisy sine: q̂, q̂̇, â and every P entry agree to
-    1e-9 of that quantity's largest magnitude over the run.
+    1e-9 of that quantity's largest magnitude over the run. With skips, a measurement that comes m periods
+    after the last is the textbook's m − 1 predictions alone, then a step.
 
     The forms sum in different orders (BLAS and LU against loops and Cholesky), so they differ by
     rounding only: observed ≤ 1e-12 on the states (â, whose gain is largest) and ≤ 3e-12 on P. A wrong
@@ -101,9 +124,11 @@ def test_ekf_eso_equals_the_plain_numpy_ekf_on_the_ur5(robot, arm_signals, omega
     P = np.diag(np.repeat(np.square(initial_std), N))
 
     got_x, ref_x, got_P, ref_P = [], [], [], []
-    for k in range(1, len(y)):
-        ekf.update(y[k], tau[k - 1])
-        x, P = plain_ekf_step(dyn, x, P, y[k], tau[k - 1], Q, R, DT)
+    for k, m in measured_steps(skips, len(y) - 1):
+        ekf.update(y[k], tau[k - m], m)
+        for _ in range(m - 1):
+            x, P = plain_ekf_predict(dyn, x, P, tau[k - m], Q, DT)
+        x, P = plain_ekf_step(dyn, x, P, y[k], tau[k - m], Q, R, DT)
         got_x.append(np.concatenate([ekf.q, ekf.qd, ekf.a]))
         ref_x.append(x)
         got_P.append(ekf.P.copy())
@@ -140,15 +165,25 @@ def plain_han_eso_step(dyn, q, qd, a, y, tau_prev, dt, beta, alpha1, alpha2, del
     return q - dt * b1 * err, qd - dt * b2 * obs.fal(err, alpha1, delta), a - dt * b3 * obs.fal(err, alpha2, delta), err
 
 
-def run_pair(observer, plain_step, y, tau):
+def plain_coast(dyn, q, qd, a, tau_prev, dt):
+    """The ESOs' prediction alone, for a period without a measurement: â held."""
+    qdd = dyn.accel(q, qd, tau_prev) + a
+    return q + dt * qd + 0.5 * dt * dt * qdd, qd + dt * qdd, a
+
+
+def run_pair(observer, plain_step, y, tau, skips=False):
     """Histories (steps, 3, n) of the observer and of plain_step(q, qd, a, y_k, τ_{k−1}) → (q, qd, a, *extra),
-    both from reset(y0), and the extras."""
+    both from reset(y0), and the extras. With skips (measured_steps), the plain form coasts over the
+    periods without a measurement (plain_coast on observer.dyn's model)."""
     observer.reset(y[0])
     state = (y[0].copy(), np.zeros(N), np.zeros(N))
     got, ref, extra = [], [], []
-    for k in range(1, len(y)):
-        observer.update(y[k], tau[k - 1])
-        out = plain_step(*state, y[k], tau[k - 1])
+    dyn = obs.NominalDynamics(observer.dyn.model) if skips else None  # its own Data, as the plain forms'
+    for k, m in measured_steps(skips, len(y) - 1):
+        observer.update(y[k], tau[k - m], m)
+        for _ in range(m - 1):
+            state = plain_coast(dyn, *state, tau[k - m], DT)
+        out = plain_step(*state, y[k], tau[k - m])
         state = out[:3]
         got.append(observer.state.copy())
         ref.append(state)
@@ -156,9 +191,11 @@ def run_pair(observer, plain_step, y, tau):
     return np.array(got), np.array(ref), extra
 
 
-def test_kf_eso_equals_the_plain_update(robot, arm_signals):
+@pytest.mark.parametrize("skips", [False, True])
+def test_kf_eso_equals_the_plain_update(robot, arm_signals, skips):
     """KfEso (kf_eso_step) against the plain constant-gain update on the UR5 nominal model, 400 steps:
-    q̂, q̂̇, â to 1e-12 of each one's range over the run.
+    q̂, q̂̇, â to 1e-12 of each one's range over the run (with skips: coasting over the periods without a
+    measurement, the gain unchanged).
 
     Same operations in the same order, and the same Pinocchio call: observed identical; the tolerance
     only allows a compiler to round differently.
@@ -168,13 +205,14 @@ def test_kf_eso_equals_the_plain_update(robot, arm_signals):
     kf = obs.KfEso(obs.NominalDynamics(robot.nominal), DT, omega0, SIGMA)
     gain = obs.steady_state_gain(DT, obs.jerk_noise_q(obs.jerk_density(omega0, SIGMA, DT), DT), SIGMA**2)
     dyn = obs.NominalDynamics(robot.nominal)
-    got, ref, _ = run_pair(kf, lambda q, qd, a, yk, tk: plain_kf_eso_step(dyn, q, qd, a, yk, tk, DT, gain), y, tau)
+    got, ref, _ = run_pair(kf, lambda q, qd, a, yk, tk: plain_kf_eso_step(dyn, q, qd, a, yk, tk, DT, gain), y, tau,
+                           skips)
     for row, name in enumerate(("q̂", "q̂̇", "â")):
         assert_close_to_range(got[:, row], ref[:, row], 1e-12, name)
 
 
-@pytest.mark.parametrize("delta", [1e-3, 1e-4])
-def test_han_eso_equals_the_plain_update_with_fal(robot, arm_signals, delta):
+@pytest.mark.parametrize("delta, skips", [(1e-3, False), (1e-4, False), (1e-3, True)])
+def test_han_eso_equals_the_plain_update_with_fal(robot, arm_signals, delta, skips):
     """HanESO (han_eso_step with its own scalar fal) against the plain update with observers.fal on the
     UR5 nominal model, 400 steps, the sim profile's gains (ω0 = 8, α = 0.5, 0.25): q̂, q̂̇, â to 1e-12
     of each one's range. δ is below the profile's 0.01 (which this sequence's errors, ≤ 2 mrad, never
@@ -192,7 +230,7 @@ def test_han_eso_equals_the_plain_update_with_fal(robot, arm_signals, delta):
     def plain(q, qd, a, yk, tk):
         return plain_han_eso_step(dyn, q, qd, a, yk, tk, DT, beta, alpha1, alpha2, delta)
 
-    got, ref, errors = run_pair(han, plain, y, tau)
+    got, ref, errors = run_pair(han, plain, y, tau, skips)
     errors = np.abs(np.array(errors))
     assert np.any(errors <= delta) and np.any(errors > delta)
     for row, name in enumerate(("q̂", "q̂̇", "â")):

@@ -387,15 +387,9 @@ class LinearDynamics:
         return self.accel(q, v, tau), A_Q.copy(), A_V.copy()
 
 
-def test_ekf_eso_equals_textbook_kalman_filter_on_a_linear_system():
-    """EkfEso (Joseph form) = standard-form linear KF with the same F, G, Q, R, P0, x0, y and τ sequences.
-
-    States agree to rel 1e-9 of each block's size and covariances to 1e-9 of √(P_ii P_jj), at every one of
-    400 steps: the two differ only by rounding (Joseph = standard form for the optimal gain; ~1e-12 seen).
-    """
-    n, omega0, sigma, initial_std = 2, 20.0, 1e-3, (1e-3, 1e-2, 1.0)
-    ekf = obs.EkfEso(LinearDynamics(), DT, omega0, sigma, initial_std)
-
+def textbook_linear_kf(omega0: float, sigma: float):
+    """F, G, H, Q, R of the textbook Kalman filter over [q, q̇, a] for LinearDynamics at period DT."""
+    n = LinearDynamics.n
     eye, zero = np.eye(n), np.zeros((n, n))
     half = 0.5 * DT * DT
     F = np.block([[eye + half * A_Q, DT * eye + half * A_V, half * eye],
@@ -404,7 +398,19 @@ def test_ekf_eso_equals_textbook_kalman_filter_on_a_linear_system():
     G = np.vstack([half * B_IN, DT * B_IN, zero])
     H = np.hstack([eye, zero, zero])
     Q = np.kron(obs.jerk_noise_q(obs.jerk_density(omega0, sigma, DT), DT), eye)
-    R = sigma**2 * eye
+    return F, G, H, Q, sigma**2 * eye
+
+
+def test_ekf_eso_equals_textbook_kalman_filter_on_a_linear_system():
+    """EkfEso (Joseph form) = standard-form linear KF with the same F, G, Q, R, P0, x0, y and τ sequences.
+
+    States agree to rel 1e-9 of each block's size and covariances to 1e-9 of √(P_ii P_jj), at every one of
+    400 steps: the two differ only by rounding (Joseph = standard form for the optimal gain; ~1e-12 seen).
+    """
+    n, omega0, sigma, initial_std = 2, 20.0, 1e-3, (1e-3, 1e-2, 1.0)
+    ekf = obs.EkfEso(LinearDynamics(), DT, omega0, sigma, initial_std)
+    F, G, H, Q, R = textbook_linear_kf(omega0, sigma)
+    half = 0.5 * DT * DT
 
     rng = np.random.default_rng(7)
     q_true, v_true, d_true = np.array([0.3, -0.2]), np.array([0.1, 0.4]), np.array([1.5, -0.7])
@@ -432,6 +438,39 @@ def test_ekf_eso_equals_textbook_kalman_filter_on_a_linear_system():
         scale = np.sqrt(np.outer(np.diag(P), np.diag(P)))
         assert np.max(np.abs(ekf.P - P) / scale) < 1e-9, f"step {k}"
         tau_prev = np.array([np.sin(k * DT), -0.5 * np.sin(2 * k * DT)]) + 0.1 * rng.standard_normal(n)
+
+
+def test_a_measurement_after_skipped_periods_is_the_textbook_filter_with_those_measurements_missing():
+    """update(y, τ, periods=m) = the textbook filter's m − 1 predictions alone (x = F x + G τ, P = F P Fᵀ + Q:
+    no measurement came), then its step, τ held throughout (the motors keep the last command while a
+    real-time loop skips periods). Same tolerances as above, 300 measurements 1 to 4 periods apart."""
+    n, omega0, sigma = 2, 20.0, 1e-3
+    ekf = obs.EkfEso(LinearDynamics(), DT, omega0, sigma)
+    F, G, H, Q, R = textbook_linear_kf(omega0, sigma)
+    rng = np.random.default_rng(3)
+    y0 = np.array([0.2, -0.1])
+    ekf.reset(y0)
+    x, P = np.concatenate([y0, np.zeros(2 * n)]), ekf.P.copy()
+    for k in range(300):
+        m = 1 + k % 4
+        tau = np.array([np.sin(0.01 * k), 0.5]) + 0.1 * rng.standard_normal(n)
+        y = 0.3 * np.sin(0.02 * k) + np.array([0.2, -0.1]) + sigma * rng.standard_normal(n)
+        ekf.update(y, tau, m)
+        for _ in range(m):
+            x, P = F @ x + G @ tau, F @ P @ F.T + Q
+        K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+        x, P = x + K @ (y - H @ x), (np.eye(3 * n) - K @ H) @ P
+        np.testing.assert_allclose(ekf.x, x, rtol=1e-9, atol=1e-9 * np.max(np.abs(x)), err_msg=f"step {k}")
+        scale = np.sqrt(np.outer(np.diag(P), np.diag(P)))
+        assert np.max(np.abs(ekf.P - P) / scale) < 1e-9, f"step {k}"
+
+
+def test_the_finite_difference_velocity_spans_the_skipped_periods():
+    """No observer: q̂̇ = (y − q̂)/(m·dt) over a measurement m periods after the last."""
+    fd = obs.FiniteDifference(2, DT)
+    fd.reset(np.array([0.1, 0.2]))
+    fd.update(np.array([0.1 + 3 * DT * 0.5, 0.2 - 3 * DT * 2.0]), np.zeros(2), 3)
+    np.testing.assert_allclose(fd.qd, [0.5, -2.0], rtol=1e-12)
 
 
 # ---------------------------------------------------------------------------------------------------

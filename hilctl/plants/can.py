@@ -22,7 +22,7 @@ import can
 import numpy as np
 
 from hilctl.driver import DecodeError, Driver, JointState, fd_frame_bits
-from hilctl.errors import HilctlError
+from hilctl.errors import HilctlError, SafetyFault
 from hilctl.lockstep import LockstepBus
 
 FrameSink = Callable[[float, str, can.Message], None]  # (t, "tx"/"rx", frame)
@@ -345,9 +345,14 @@ class CanPlant:
     has_truth = False
     torque_lag = 2  # measured_under is the command two cycles before: replies lag one command (hilctl.replay)
 
-    def __init__(self, driver: Driver, transport: CanTransport, reply_timeout_s: float):
+    def __init__(self, driver: Driver, transport: CanTransport, reply_timeout_s: float,
+                 max_send_gap_s: float = math.inf):
+        """max_send_gap_s: the longest time between two cycles' commands; a cycle's command later than that
+        after the last one is not sent (a stall after the loop's own check at the top of the cycle)."""
         self.driver, self.transport = driver, transport
         self.reply_timeout_s = reply_timeout_s
+        self.max_send_gap_s = max_send_gap_s
+        self._sent_at = math.inf  # when the last cycle's command (or the bring-up) went out
         self.n = driver.n
         self.q = np.full(self.n, np.nan)
         self.fresh = np.zeros(self.n, bool)
@@ -382,7 +387,7 @@ class CanPlant:
         self.transport.check_format()  # the loop's stop() then disables, every reply taken
         self._absorb(states)
         self.transport.discard_stale(self.driver)
-        self.transport.t0 = self.transport.clock()  # /can/frames on the same time base as the cycles
+        self.transport.t0 = self._sent_at = self.transport.clock()  # /can/frames on the cycles' time base
         return self.q.copy()
 
     def exchange(self, tau: np.ndarray) -> np.ndarray:
@@ -391,6 +396,14 @@ class CanPlant:
         # A reply carries the state from before the command it answers: this exchange's replies show
         # the arm under the previous command.
         self.measured_under, self._sent = self._sent, np.array(tau, float)
+        # The loop checked for a stall when the cycle began; one that struck since (a SIGSTOP, a frozen
+        # machine) would send a command computed before it. Checked as late as can be, just before the send.
+        now = self.transport.clock()
+        if now - self._sent_at > self.max_send_gap_s:
+            raise SafetyFault(f"the loop stalled: {(now - self._sent_at) * 1e3:.0f} ms since the last command "
+                              f"(at most {self.max_send_gap_s * 1e3:.0f} ms); the command computed before it is "
+                              "not sent")
+        self._sent_at = now
         self.transport.send(cycle.frames)
         states = self.transport.collect(self.driver, cycle.expected, self.reply_timeout_s)
         self.transport.counts.expected += cycle.expected
