@@ -343,6 +343,15 @@ class FakeTransport:
     def send_periodic(self, msg, period_s):
         return self.bus.send_periodic(msg, period_s)
 
+    def discard_stale(self) -> None:
+        """Drop what is queued, as CanPlant.exchange does before each command: replies to a bring-up
+        exchange that came after its deadline (50 ms; on a slow machine the drives' threads answer later)."""
+        while True:
+            try:
+                self.rx.get_nowait()
+            except queue.Empty:
+                return
+
     def collect(self, driver, expected, timeout_s):
         deadline = time.monotonic() + timeout_s
         states: dict[int, JointState] = {}
@@ -498,6 +507,8 @@ def test_rated_torque_mismatch_is_refused(rigs):
 def test_torque_reaches_the_arm_at_the_next_sync_and_replies_carry_the_state_before(rigs):
     rig = rigs(params())
     rig.driver.bring_up(rig.transport)
+    rig.barrier()  # every reply the drives sent is in the queue: the late ones go, none to come
+    rig.transport.discard_stale()
     q_before = list(rig.arm.q)
     tau = np.array([0.3, -0.3, 0.6, -0.6, 1.2, 0.0012])
     cycle = rig.driver.cycle(tau)
