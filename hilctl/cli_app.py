@@ -7,6 +7,8 @@ import enum
 import functools
 import signal
 import sys
+import threading
+import time
 from pathlib import Path
 
 import typer
@@ -142,17 +144,62 @@ def terminate(signum, frame) -> None:
     raise KeyboardInterrupt(interrupt_state["seen"])
 
 
-def progress_bar():
-    from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
+class RunProgress:
+    """The progress line of a run: what runs, a bar, the share done, the run's time and the time elapsed.
+    A thread redraws it twice a second on a terminal (elsewhere it is printed once, at the end) with plain
+    string formatting, ≈ 20 µs a redraw. Rich's progress bar redrew ten times a second for ≈ 1.4 ms, all
+    of it holding the interpreter the control loop needs: at 1 kHz, a late cycle every 100 ms."""
 
-    return Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        TaskProgressColumn(),
-        TextColumn("t = {task.fields[sim]:.2f} s"),
-        TimeElapsedColumn(),
-        console=console,
-    )
+    REDRAW_S, WIDTH = 0.5, 40
+
+    def __init__(self, description: str, total: int, dt: float):
+        self.description, self.total, self.dt = description, max(1, int(total)), dt
+        self._k, self._started = 0, time.monotonic()
+        self._color = console.is_terminal and not console.no_color
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._redraw, name="hilctl progress", daemon=True)
+
+    def update(self, k: int) -> None:
+        """Cycles done: what the loop calls, every few cycles."""
+        self._k = k
+
+    def __enter__(self) -> RunProgress:
+        if console.is_terminal:
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+        self._write(self._line())
+        console.file.write("\n")
+
+    def _redraw(self) -> None:
+        while not self._stop.wait(self.REDRAW_S):
+            self._write(self._line())
+
+    def _write(self, text: str) -> None:
+        out = console.file
+        out.write(("\r" + text + "\x1b[K") if console.is_terminal else text)
+        out.flush()
+
+    def _line(self) -> str:
+        k = self._k
+        done = min(1.0, k / self.total)
+        elapsed = int(time.monotonic() - self._started)
+        figures = (f"{100 * done:3.0f}% t = {k * self.dt:.2f} s "
+                   f"{elapsed // 3600}:{elapsed // 60 % 60:02d}:{elapsed % 60:02d}")
+        # On one line of the terminal, or the redraw would start a new one each time.
+        width = max(0, min(self.WIDTH, console.width - len(self.description) - len(figures) - 3))
+        filled = round(done * width)
+        bar, rest = "━" * filled, "━" * (width - filled)
+        if self._color:  # Rich's colours: bold, pink, grey
+            description = f"\x1b[1m{self.description}\x1b[0m"
+            bar, rest = f"\x1b[38;5;197m{bar}", f"\x1b[38;5;237m{rest}\x1b[0m"
+        else:
+            description, rest = self.description, " " * len(rest)
+        return f"{description} {bar}{rest} {figures}"
 
 
 def finite_json(value):

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from hilctl.cli_app import app, checkpoint, console, err_console, interrupt_state, interruptible, progress_bar, stop_on
+from hilctl.cli_app import RunProgress, app, checkpoint, console, err_console, interrupt_state, interruptible, stop_on
 from hilctl.cli_run import preflight
 from hilctl.errors import HilctlError
 from hilctl.text import shown
@@ -69,10 +69,9 @@ def identify_command(profile: str, out: Path, set_: list[str], emulate: bool, ye
         checkpoint()
         if exp.plant_kind.on_bus:
             preflight(exp, yes)
-        with progress_bar() as bar:
-            task = bar.add_task(f"{shown(lp.source.stem)} · {what}", total=exp.n_cycles, sim=0.0)
-            result = ident.run_logged(exp, what, lambda k, task=task, dt=exp.dt: bar.update(task, completed=k,
-                                                                                           sim=k * dt))
+        with RunProgress(f"{shown(lp.source.stem)} · {what}", exp.n_cycles, exp.dt) as progress:
+            result = ident.run_logged(exp, what, progress.update)
+            progress.update(result.outcome.cycles)
         console.print(f"log: [bold]{shown(result.log_path)}[/bold] ({result.outcome.cycles} cycles)", soft_wrap=True)
         if result.outcome.interrupted:
             interrupt_state["seen"], interrupt_state["said"] = None, True  # handled: the run stopped and said so

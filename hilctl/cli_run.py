@@ -10,6 +10,7 @@ from rich.table import Table
 
 from hilctl.cli_app import (
     InterruptNoted,
+    RunProgress,
     StrategyName,
     app,
     checkpoint,
@@ -18,7 +19,6 @@ from hilctl.cli_app import (
     interrupt_state,
     interruptible,
     name_of,
-    progress_bar,
     show_comparison,
     stop_on,
 )
@@ -115,9 +115,9 @@ def _run_all(lp, experiments, yes: bool) -> tuple[list, bool]:
         checkpoint()
         if exp.plant_kind.on_bus:
             preflight(exp, yes)
-        with progress_bar() as bar:
-            task = bar.add_task(f"{shown(lp.source.stem)} · {exp.controller}", total=exp.n_cycles, sim=0.0)
-            result = exp.run(lambda k, task=task, dt=exp.dt: bar.update(task, completed=k, sim=k * dt))
+        with RunProgress(f"{shown(lp.source.stem)} · {exp.controller}", exp.n_cycles, exp.dt) as progress:
+            result = exp.run(progress.update)
+            progress.update(result.outcome.cycles)
         _print_summary(result)
         if result.outcome.interrupted:
             interrupt_state["seen"], interrupt_state["said"] = None, True  # handled: the run stopped and said so
