@@ -29,7 +29,7 @@ from hilctl.driver import DriverError, MotorConfigMismatch
 from hilctl.errors import HilctlError, LogError, ProfileError, RunLogFailed
 from hilctl.lockstep import LockstepClock, SteppedTime
 from hilctl.log import LogExists, RunLog
-from hilctl.log_format import FRAMES_TOPIC, TIMING_TOPIC, TORQUE_LAG
+from hilctl.log_format import TIMING_TOPIC, TORQUE_LAG
 from hilctl.loop import LoopOutcome, LoopParts, compile_kernels, run_loop, signals_held
 from hilctl.model import Robot
 from hilctl.plants import PlantKind, plant_kind
@@ -249,6 +249,9 @@ class Experiment:
         # What the observer was fed each cycle, for `hilctl replay`: q_meas of the cycle and tau_applied
         # this many logged cycles before (zero before the first).
         metadata[TORQUE_LAG] = str(self.plant.torque_lag)
+        # A run on the wall clock writes its log from a process of its own: a writer thread would take the
+        # interpreter from the loop in the middle of its cycles.
+        realtime = self.parts["clock"].realtime
         log = None
         try:
             with signals_held():  # a Ctrl-C waits until the log exists whole, then ends it below
@@ -256,7 +259,7 @@ class Experiment:
                     path = log_path or log_path_for(self.log_dir, lp.source.stem, self.controller, now)
                     try:
                         log = log_type(path, self.robot.n, self.plant.has_truth, metadata, lossless=kind.lossless_log,
-                                       extra_topics=self.extra_topics, records=records)
+                                       extra_topics=self.extra_topics, records=records, own_process=realtime)
                         break
                     except LogExists:
                         if log_path is not None:
@@ -277,10 +280,9 @@ class Experiment:
         notes: list[str] = []
         outcome: LoopOutcome | None = None
         switch_interval = sys.getswitchinterval()
-        realtime = self.parts["clock"].realtime
         try:
             if kind.on_bus:
-                self.session.transport.sink = lambda t, d, m: log.record(FRAMES_TOPIC, t, frame_record(t, d, m))
+                self.session.transport.sink = log.frame
 
             def tune() -> None:
                 notes.extend(tune_for_realtime(p.realtime.priority, p.realtime.cpu, self.session.realtime_threads(),
@@ -359,14 +361,3 @@ def motors_json(joint_names, motors: list[dict]) -> str:
 
     return json.dumps([{"index": j + 1, "name": name, "config": motors[j] if j < len(motors) else {}}
                        for j, name in enumerate(joint_names)])
-
-
-def frame_record(t: float, direction: str, msg) -> dict:
-    """/can/frames: `t` is when hilctl read or sent the frame; a received frame also carries the
-    interface's own receive timestamp where it gives one (SocketCAN: the kernel's)."""
-    record = {"t": t, "dir": direction, "id": msg.arbitration_id, "extended": msg.is_extended_id,
-              "dlc": msg.dlc, "data": bytes(msg.data).hex(), "fd": msg.is_fd,
-              "brs": msg.bitrate_switch}
-    if direction == "rx" and msg.timestamp:
-        record["rx_timestamp"] = msg.timestamp
-    return record

@@ -31,6 +31,7 @@ from hilctl.log_format import (
     FRAMES_TOPIC,
     TIMING_TOPIC,
     log_time,
+    message_record,
 )
 
 DEFAULT_HOST, DEFAULT_PORT = "127.0.0.1", 8765  # 8765: what Foxglove's "open connection" offers first
@@ -253,6 +254,11 @@ class LiveLog:
         self._log.record(topic, t, payload)
         if self._sampled or topic not in (TIMING_TOPIC, FRAMES_TOPIC):
             self._server.publish(topic, log_time(self._start_ns, t), payload)
+
+    def frame(self, t: float, direction: str, msg) -> None:
+        self._log.frame(t, direction, msg)
+        if self._sampled:
+            self._server.publish(FRAMES_TOPIC, log_time(self._start_ns, t), message_record(t, direction, msg))
 
     def __getattr__(self, name):  # the rest of the log's interface (close, writer_thread, dropped, …)
         return getattr(self._log, name)

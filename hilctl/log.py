@@ -3,12 +3,19 @@
 Channels: `/hil/cycle` (protobuf `hilctl.Cycle`, one message per control cycle, see cycle_codec)
 and `/hil/events` (JSON, JSON Schema `hilctl.Event`); the metadata record `hilctl` holds the
 caller's strings. log_time = publish_time = start_ns + round(t * 1e9), start_ns being the wall
-clock when the log was opened.
+clock when the log was opened. What writes the file is hilctl.log_writer's, on a thread of this
+process or in a process of its own.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
+import os
 import queue
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -16,45 +23,28 @@ from pathlib import Path
 import numpy as np
 import orjson
 
-from hilctl import __version__
-from hilctl.cycle_codec import (
-    CYCLE_FIELDS,
-    EXTRA_FIELDS,
-    MESSAGE_NAME,
-    TRUTH_FIELDS,
-    CycleLayout,
-    file_descriptor_set,
-)
+from hilctl.cycle_codec import CYCLE_FIELDS, EXTRA_FIELDS, TRUTH_FIELDS
 from hilctl.errors import LogError
-from hilctl.log_format import (
-    CYCLE_TOPIC,
-    EVENT_KINDS,
-    EVENT_SCHEMA,
-    EVENT_TOPIC,
-    EXTRA_CHANNELS,
-    METADATA_CRC,
-    METADATA_NAME,
-    log_time,
-    metadata_crc,
-    os_reason,
-)
-from hilctl.mcap_writer import BlockWriter
+from hilctl.log_format import EVENT_KINDS, FRAMES_TOPIC, message_record, os_reason
+from hilctl.log_writer import BLOCK, CYCLE, END, EVENT, RECORD, SPEC, LogFile, LogSpec, can_frame, frame
 from hilctl.safeio import create_exclusive
 
 # fmt: off
-CHUNK_SIZE = 256 * 1024  # small chunks bound what a killed run loses: the chunk being filled
 MAX_QUEUED = 60_000  # ~1 min at 1 kHz of backlog (~60 MB); past this a real-time run drops and counts
 # The writer thread's idle poll, which adds at most this to close(). A stepped simulation polls
 # seldom, for big blocks (fewer hand-overs of the interpreter); a real-time run often, so that the
 # writer's bursts stay short beside a loop with a deadline: the writer holds the interpreter for a whole
 # burst, and the loop, woken by its replies, waits behind it. At 1 kHz on CAN FD (14 records a cycle),
 # a 2 ms poll delayed that wake-up by p90 310-460 µs and 20-25 % of periods were missed; at 0.5 ms,
-# p90 50-220 µs and 1-3 % (a busy 2-core machine; bench/README.md).
+# p90 50-220 µs and 1-3 % (a busy 2-core machine; bench/README.md). A run on the wall clock writes
+# from a process of its own instead (own_process), which shares no interpreter with the loop.
 POLL_S, POLL_LOSSLESS_S = 0.0005, 0.02
-BLOCK = 1024  # most cycles encoded in one block
-# Fewer cycles than this go message by message: an array block's set-up (≈ 0.15 ms) is more than ten
-# cycles encoded one at a time, and a real-time writer at 1 kHz takes a cycle or two per wake-up.
-SMALL_BLOCK = 16
+# What the pipe to a writer process may hold before the run holds the rest itself (1 MiB is Linux's
+# default ceiling for an unprivileged process; ≈ 0.4 s at 1 kHz on CAN FD).
+PIPE_BYTES = 1 << 20
+# What the run holds beyond that (≈ 25 s at 1 kHz on CAN FD) before a cycle is dropped and counted.
+MAX_BACKLOG_BYTES = 64 << 20
+# fmt: on
 
 
 class LogExists(LogError):
@@ -62,16 +52,16 @@ class LogExists(LogError):
 
 
 class RunLog:
-    """Context manager. Writes from a background thread so the control thread never blocks."""
+    """Context manager. The control thread only hands items over: it never blocks on the disk."""
 
     def __init__(self, path: Path, n_joints: int, with_truth: bool, metadata: dict[str, str],
                  lossless: bool = False, extra_topics: tuple[str, ...] = (), extra_fields: tuple[str, ...] = (),
-                 records: dict[str, dict[str, str]] | None = None):
-        """records: metadata records besides `hilctl` (CAN runs: `motors`, key `joints`, a JSON array)."""
+                 records: dict[str, dict[str, str]] | None = None, own_process: bool = False):
+        """records: metadata records besides `hilctl` (CAN runs: `motors`, key `joints`, a JSON array).
+        own_process: written by a process of its own (a run on the wall clock), not a thread of this one."""
         # lossless: wait for the writer instead of dropping when it falls far behind. Right for a
         # stepped simulation, which has no deadline and can outrun the disk; wrong on hardware.
         self.lossless = lossless
-        self._poll_s = POLL_LOSSLESS_S if lossless else POLL_S
         self.path, self.n_joints = Path(path), int(n_joints)
         # extra_fields: of EXTRA_FIELDS, after the others (a replayed hardware log's residual).
         self.fields: tuple[str, ...] = CYCLE_FIELDS + (TRUTH_FIELDS if with_truth else ()) + tuple(extra_fields)
@@ -80,69 +70,45 @@ class RunLog:
             raise ValueError(f"extra log fields must be of {EXTRA_FIELDS}, got {extra_fields}")
         if not all(isinstance(k, str) and isinstance(v, str) for k, v in metadata.items()):
             raise TypeError("run log metadata must map str to str")
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()  # put is C code and never blocks
-        self.failed: BaseException | None = None  # the writer thread's exception, once it has died
+        self.extra_topics = tuple(extra_topics)
+        self.failed: BaseException | None = None  # the writer's exception, once it has died
         self._closed, self._close_lock = False, threading.Lock()
-        self._written = self._events = 0
         self.dropped = 0  # write_cycle/event calls not logged (writer failed, closed, or far behind)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             # Never over an existing file, never through a planted link: two runs in one second pick one
             # name, and in a shared folder a link could point anywhere (see hilctl.safeio).
             try:
-                self._file = create_exclusive(self.path)  # closed by the writer thread
+                stream = create_exclusive(self.path)  # the writer's to close
             except FileExistsError:
                 raise LogExists(f"cannot write log {self.path}: something is already there") from None
             self.start_ns = time.time_ns()
-            w = self._writer = BlockWriter(self._file, chunk_size=CHUNK_SIZE)
-            # The file object buffers this, so a full disk usually shows up later, via close().
-            w.start(profile="", library=f"hilctl/{__version__}")
-            self._layout = CycleLayout(self.fields, self.n_joints)
-            schema = w.register_schema(MESSAGE_NAME, "protobuf", file_descriptor_set())
-            # The channel says which fields this run has, so a reader knows the layout before a message.
-            layout = {"fields": ",".join(self.fields), "joints": str(self.n_joints)}
-            self._cycle_ch = w.register_channel(CYCLE_TOPIC, "protobuf", schema, layout)
-            schema = w.register_schema("hilctl.Event", "jsonschema", EVENT_SCHEMA)
-            self._event_ch = w.register_channel(EVENT_TOPIC, "json", schema)
-            self._extra = {}  # topic -> [channel id, sequence]: timing and raw frames of CAN runs
-            for topic in extra_topics:
-                name, data = EXTRA_CHANNELS[topic]
-                self._extra[topic] = [w.register_channel(topic, "json", w.register_schema(name, "jsonschema", data)), 0]
-            w.add_metadata(METADATA_NAME, {**metadata, METADATA_CRC: metadata_crc(metadata)})
-            for name, record in (records or {}).items():
-                w.add_metadata(name, record)
-            try:
-                self._file.flush()  # what the log is, on disk before the first cycle
-            except OSError:
-                pass  # a full disk: the writer thread meets the same error and reports it (close())
+            spec = LogSpec(self.fields, self.n_joints, dict(metadata), dict(records or {}), self.extra_topics,
+                           self.start_ns)
+            self._writer = (_WriterProcess if own_process else _WriterThread)(self, stream, spec)
         except OSError as exc:
-            if hasattr(self, "_file"):
-                self._file.close()
+            if "stream" in locals():
+                stream.close()
             raise LogError(f"cannot write log {self.path}: {os_reason(exc)}") from exc
-        self._thread = threading.Thread(target=self._run, name=f"RunLog({self.path.name})", daemon=True)
-        self._thread.start()
 
     def writer_thread(self) -> int | None:
-        """Native id of the writer thread: a real-time loop gives it its priority, since a writer descheduled
-        while it holds the interpreter's lock would hold up the loop too."""
-        return self._thread.native_id
+        """Native id of the writer thread, if it is one of this process: a real-time loop gives it its
+        priority, since a writer descheduled while it holds the interpreter's lock would hold up the loop too."""
+        return self._writer.thread_id()
 
     @property
     def cycles_written(self) -> int:
-        return self._written
+        return self._writer.cycles_written()
 
     def write_cycle(self, k: int, t: float, values: np.ndarray) -> None:
-        if self._queue.qsize() >= MAX_QUEUED and self.lossless:
-            while self._queue.qsize() >= MAX_QUEUED // 2 and self.failed is None:
-                time.sleep(self._poll_s)
-        if self.failed is not None or self._closed or self._queue.qsize() >= MAX_QUEUED:
+        if self.failed is not None or self._closed or not self._writer.room_for_a_cycle():
             self.dropped += 1
             return
         # A copy, since the caller reuses its buffer.
         rows = np.array(values, dtype=np.float64, order="C")
         if rows.shape != self._shape:
             raise ValueError(f"write_cycle expects shape {self._shape}, got {rows.shape}")
-        self._queue.put((int(k), float(t), rows))
+        self._writer.cycle(int(k), float(t), rows)
 
     def event(self, t: float, kind: str, reason: str = "", detail: str = "") -> None:
         if kind not in EVENT_KINDS:
@@ -150,25 +116,26 @@ class RunLog:
         if self.failed is not None or self._closed:
             self.dropped += 1
             return
-        self._queue.put((None, float(t), {"t": float(t), "kind": kind, "reason": str(reason), "detail": str(detail)}))
+        data = orjson.dumps({"t": float(t), "kind": kind, "reason": str(reason), "detail": str(detail)})
+        self._writer.event(float(t), data)
 
     def record(self, topic: str, t: float, payload: dict) -> None:
         """A message on one of the extra JSON topics (/hil/timing, /can/frames, /monitor/joints); never blocks."""
+        if topic not in self.extra_topics:
+            raise ValueError(f"{topic} is not one of this log's topics {self.extra_topics}")
         if self.failed is not None or self._closed:
             self.dropped += 1
             return
-        self._queue.put((topic, float(t), payload))
+        self._writer.record(topic, float(t), orjson.dumps(payload))
 
-    def _add_event(self, ns: int, payload: dict) -> None:
-        self._events += 1
-        self._writer.add_message(self._event_ch, ns, orjson.dumps(payload), ns, self._events)
-
-    def _get(self):
-        while True:  # poll: a put that must wake a blocked get() costs the control thread ~8 µs more
-            try:
-                return self._queue.get_nowait()
-            except queue.Empty:
-                time.sleep(self._poll_s)
+    def frame(self, t: float, direction: str, msg) -> None:
+        """A python-can Message sent ("tx") or received ("rx") at t, on /can/frames; never blocks."""
+        if FRAMES_TOPIC not in self.extra_topics:
+            raise ValueError(f"{FRAMES_TOPIC} is not one of this log's topics {self.extra_topics}")
+        if self.failed is not None or self._closed:
+            self.dropped += 1
+            return
+        self._writer.frame(float(t), direction, msg)
 
     def write_cycles(self, k: np.ndarray, t: np.ndarray, values: np.ndarray) -> None:
         """Many cycles at once (N,), (N,), (N, fields, joints): for a writer without a deadline (a replay)."""
@@ -178,108 +145,14 @@ class RunLog:
         if self.failed is not None or self._closed:
             self.dropped += len(values)
             return
-        for at in range(0, len(values), BLOCK):
-            self._queue.put((np.asarray(k[at:at + BLOCK], np.int64), np.asarray(t[at:at + BLOCK], np.float64),
-                             values[at:at + BLOCK]))
-
-    def _write_cycles(self, cycles: list) -> None:
-        """Consecutive cycles as one block: encoding and records in a few array operations; a few of them
-        one by one (the same bytes: CycleLayout.encode_one)."""
-        if len(cycles) < SMALL_BLOCK:
-            start, encode = self.start_ns, self._layout.encode_one
-            self._writer.add_messages(self._cycle_ch, [log_time(start, t) for _, t, _ in cycles],
-                                      [encode(k, t, values) for k, t, values in cycles],
-                                      [k & 0xFFFFFFFF for k, _, _ in cycles])
-            self._written += len(cycles)
-            return
-        k = np.fromiter((c[0] for c in cycles), np.int64, len(cycles))
-        t = np.fromiter((c[1] for c in cycles), np.float64, len(cycles))
-        self._write_block(k, t, np.stack([c[2] for c in cycles]))
-
-    def _write_block(self, k: np.ndarray, t: np.ndarray, values: np.ndarray) -> None:
-        finite = np.isfinite(t)
-        ns = np.full(len(k), self.start_ns, np.int64)
-        ns[finite] += np.rint(t[finite] * 1e9).astype(np.int64)
-        payloads = self._layout.encode_block(k, t, values)
-        self._writer.add_block(self._cycle_ch, ns.astype(np.uint64), payloads, (k & 0xFFFFFFFF).astype(np.uint32))
-        self._written += len(k)
-
-    def _write_records(self, topic: str, records: list) -> None:
-        """Consecutive messages of one extra topic: (t, payload) each."""
-        channel, start = self._extra[topic], self.start_ns
-        first = channel[1] + 1
-        channel[1] += len(records)
-        times = [log_time(start, t) for t, _ in records]
-        self._writer.add_messages(channel[0], times, [orjson.dumps(payload) for _, payload in records],
-                                  [s & 0xFFFFFFFF for s in range(first, first + len(records))])
-
-    def _run(self) -> None:
-        w, t = self._writer, 0.0
-        cycles: list = []  # consecutive cycles, written as one block
-        records: list = []  # consecutive messages of one extra topic, `topic`'s
-        topic = None
-        item = ()
-
-        def flush() -> None:
-            nonlocal cycles, records
-            if cycles:
-                self._write_cycles(cycles)
-                cycles = []
-            if records:
-                self._write_records(topic, records)
-                records = []
-
-        try:
-            while (item := self._get()) is not None:
-                while item is not None:  # take what is queued; what comes in a row goes in one call
-                    k, t, payload = item
-                    if type(k) is int:
-                        if records:
-                            flush()
-                        cycles.append(item)
-                    elif type(k) is str:
-                        if cycles or (records and k != topic):
-                            flush()
-                        topic = k
-                        records.append((t, payload))
-                    else:
-                        flush()
-                        if isinstance(k, np.ndarray):
-                            self._write_block(k, t, payload)
-                            t = float(t[-1]) if len(t) else 0.0
-                        else:  # None: an event
-                            self._add_event(log_time(self.start_ns, t), payload)
-                    if len(cycles) >= BLOCK or len(records) >= BLOCK:
-                        break
-                    try:
-                        item = self._queue.get_nowait()
-                    except queue.Empty:
-                        break
-                flush()
-                if item is None:
-                    break
-            if self.dropped:  # say so in the log itself, where the analysis will look
-                detail = f"{self.dropped} cycles/events dropped: the log writer could not keep up"
-                payload = {"t": t, "kind": "info", "reason": "dropped", "detail": detail}
-                self._add_event(log_time(self.start_ns, t), payload)
-            w.finish()
-            self._file.close()
-        except Exception as exc:  # reported by close(), never on the control thread
-            self.failed = exc
-            try:
-                self._file.close()
-            except OSError:
-                pass  # the buffered tail fails the same way; the first error is the one to report
-            while item is not None:  # drain up to close()'s sentinel, unless finish() already took it
-                item = self._get()
+        self._writer.cycles(np.asarray(k, np.int64), np.asarray(t, np.float64), values)
 
     def close(self) -> None:
         with self._close_lock:
             if self._closed:
                 return
             self._closed = True
-            self._queue.put(None)
-            self._thread.join()
+            self._writer.close()
         if self.failed is not None:
             raise LogError(f"cannot write log {self.path}: {os_reason(self.failed)}") from self.failed
 
@@ -293,3 +166,181 @@ class RunLog:
             if exc is None or not hasattr(exc, "add_note"):  # add_note: Python 3.11+
                 raise
             exc.add_note(str(log_exc))  # don't mask the error that ended the run
+
+
+class _WriterThread:
+    """The file written by a thread of this process, from a queue the control thread puts items in."""
+
+    def __init__(self, log: RunLog, stream, spec: LogSpec):
+        self.log, self._queue = log, queue.SimpleQueue()  # put is C code and never blocks
+        self._poll_s = POLL_LOSSLESS_S if log.lossless else POLL_S
+        self._file = LogFile(stream, spec)  # its header written here: an error shows at the call
+        self._thread = threading.Thread(target=self._run, name=f"RunLog({log.path.name})", daemon=True)
+        self._thread.start()
+
+    def thread_id(self) -> int | None:
+        return self._thread.native_id
+
+    def cycles_written(self) -> int:
+        return self._file.written
+
+    def room_for_a_cycle(self) -> bool:
+        if self._queue.qsize() >= MAX_QUEUED and self.log.lossless:
+            while self._queue.qsize() >= MAX_QUEUED // 2 and self.log.failed is None:
+                time.sleep(self._poll_s)
+        return self._queue.qsize() < MAX_QUEUED
+
+    def cycle(self, k: int, t: float, rows: np.ndarray) -> None:
+        self._queue.put((k, t, rows))
+
+    def cycles(self, k: np.ndarray, t: np.ndarray, values: np.ndarray) -> None:
+        for at in range(0, len(values), BLOCK):
+            self._queue.put((k[at:at + BLOCK], t[at:at + BLOCK], values[at:at + BLOCK]))
+
+    def event(self, t: float, data: bytes) -> None:
+        self._queue.put((None, t, data))
+
+    def record(self, topic: str, t: float, data: bytes) -> None:
+        self._queue.put((topic, t, data))
+
+    def frame(self, t: float, direction: str, msg) -> None:
+        self._queue.put((FRAMES_TOPIC, t, orjson.dumps(message_record(t, direction, msg))))
+
+    def _get(self):
+        while True:  # poll: a put that must wake a blocked get() costs the control thread ~8 µs more
+            try:
+                return self._queue.get_nowait()
+            except queue.Empty:
+                time.sleep(self._poll_s)
+
+    def _run(self) -> None:
+        try:
+            t = self._file.write_items(self._get, self._queue.get_nowait)
+        except Exception as exc:
+            self._failed(exc)
+            while self._get() is not None:  # drain up to close()'s sentinel
+                pass
+            return
+        try:
+            self._file.finish(self.log.dropped, t)
+        except Exception as exc:
+            self._failed(exc)
+
+    def _failed(self, exc: Exception) -> None:
+        """Reported by close(), never on the control thread."""
+        self.log.failed = exc
+        try:
+            self._file.stream.close()
+        except OSError:
+            pass  # the buffered tail fails the same way; the first error is the one to report
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join()
+
+
+class _WriterProcess:
+    """The file written by `python -m hilctl.log_writer`: this process frames the items into a pipe,
+    once a cycle, and never waits on it (what the pipe cannot take yet waits here, up to a bound)."""
+
+    def __init__(self, log: RunLog, stream, spec: LogSpec):
+        self.log = log
+        self._topics = {topic: i for i, topic in enumerate(spec.extra_topics)}
+        self._pending = bytearray(frame(SPEC, 0, 0.0, spec.to_json()))
+        self._cycles = 0
+        self._stderr = tempfile.TemporaryFile()
+        read, self._pipe = os.pipe()
+        try:
+            try:
+                fcntl.fcntl(self._pipe, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+            except OSError:
+                pass  # a lower ceiling: the backlog here takes the rest
+            os.set_blocking(self._pipe, False)
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "hilctl.log_writer", str(read), str(stream.fileno())],
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=self._stderr,
+                pass_fds=(read, stream.fileno()),
+                start_new_session=True)  # a Ctrl-C at the terminal is the run's: it ends the log itself
+        except BaseException:
+            os.close(self._pipe)
+            raise
+        finally:
+            os.close(read)
+            stream.close()  # the writer's copy is the one that writes
+        self._send()
+
+    def thread_id(self) -> int | None:
+        return None  # none of this process's: it shares no interpreter with the loop
+
+    def cycles_written(self) -> int:
+        return self._cycles  # handed to the writer; close() waits until they are written
+
+    def room_for_a_cycle(self) -> bool:
+        if len(self._pending) < MAX_BACKLOG_BYTES:
+            return True
+        if self.log.lossless:
+            self._send(wait=True)
+            return self.log.failed is None
+        return False
+
+    def cycle(self, k: int, t: float, rows: np.ndarray) -> None:
+        self._pending += frame(CYCLE, k, t, rows.tobytes())
+        self._cycles += 1
+        self._send()  # once a cycle: what came since the last one goes with it
+
+    def cycles(self, k: np.ndarray, t: np.ndarray, values: np.ndarray) -> None:
+        for cycle in zip(k.tolist(), t.tolist(), values, strict=True):
+            if self.room_for_a_cycle():
+                self.cycle(*cycle)
+            else:
+                self.log.dropped += 1
+
+    def event(self, t: float, data: bytes) -> None:
+        self._pending += frame(EVENT, 0, t, data)
+
+    def record(self, topic: str, t: float, data: bytes) -> None:
+        self._pending += frame(RECORD, 0, t, data, self._topics[topic])
+
+    def frame(self, t: float, direction: str, msg) -> None:
+        self._pending += can_frame(t, direction, msg)
+
+    def _send(self, wait: bool = False) -> None:
+        if wait:
+            os.set_blocking(self._pipe, True)
+        try:
+            while self._pending:
+                sent = os.write(self._pipe, self._pending)
+                del self._pending[:sent]
+                if not wait:
+                    break
+        except BlockingIOError:
+            pass  # the pipe is full: the rest goes with a later cycle
+        except BrokenPipeError:
+            self._pending.clear()
+            self._ended()
+        finally:
+            if wait:
+                os.set_blocking(self._pipe, False)
+
+    def _ended(self) -> None:
+        """The writer has exited: its reason is the run's log error."""
+        code = self.proc.wait()
+        self._stderr.seek(0)
+        line = self._stderr.read().decode(errors="replace").strip().splitlines()[-1:]
+        number, _, reason = (line[0] if line else "").partition("\t")
+        if code == 0 and not line:
+            return
+        if number.isdigit() and int(number):
+            self.log.failed = OSError(int(number), reason)
+        else:
+            why = reason or (f"exit status {code}" if code >= 0 else f"killed by signal {-code}")
+            self.log.failed = ChildProcessError(errno.ECHILD, f"the log writer process failed ({why})")
+
+    def close(self) -> None:
+        if self.log.failed is None:
+            self._pending += frame(END, self.log.dropped, 0.0, b"")
+            self._send(wait=True)
+        os.close(self._pipe)
+        if self.log.failed is None:
+            self._ended()
+        self._stderr.close()

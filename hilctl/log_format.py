@@ -55,6 +55,25 @@ FRAME_SCHEMA = _schema("hilctl.CanFrame", "One raw CAN frame, as sent or receive
     "rx_timestamp": {"type": "number", "description": "rx only, where the interface gives one: its receive "
                                                       "timestamp (SocketCAN: the kernel's), epoch seconds"},
 })
+
+
+def frame_record(t: float, direction: str, arbitration_id: int, extended: bool, dlc: int, data: bytes, fd: bool,
+                 brs: bool, rx_timestamp: float) -> dict:
+    """/can/frames: `t` is when hilctl read or sent the frame; a received frame also carries the
+    interface's own receive timestamp where it gives one (SocketCAN: the kernel's; 0: none)."""
+    record = {"t": t, "dir": direction, "id": arbitration_id, "extended": extended, "dlc": dlc, "data": data.hex(),
+              "fd": fd, "brs": brs}
+    if direction == "rx" and rx_timestamp:
+        record["rx_timestamp"] = rx_timestamp
+    return record
+
+
+def message_record(t: float, direction: str, msg) -> dict:
+    """frame_record of a python-can Message."""
+    return frame_record(t, direction, msg.arbitration_id, msg.is_extended_id, msg.dlc, bytes(msg.data), msg.is_fd,
+                        msg.bitrate_switch, msg.timestamp or 0.0)
+
+
 MONITOR_TOPIC = "/monitor/joints"
 _PER_JOINT = {"type": "array", "items": {"type": ["number", "null"]}}
 MONITOR_SCHEMA = _schema("hilctl.MonitorSample", "Every joint's state as `hilctl monitor` read it, torque off; "

@@ -158,9 +158,9 @@ class BlockWriter:
         stats.message_count += count
         stats.channel_message_counts[channel] = stats.channel_message_counts.get(channel, 0) + count
         if len(self._chunk) >= self.chunk_size:
-            self._close_chunk()
+            self.close_chunk()
 
-    def _close_chunk(self) -> None:
+    def close_chunk(self) -> None:
         if self._chunk_start is None:  # schemas and channels alone wait for the first message
             return
         data = bytes(self._chunk)
@@ -188,7 +188,7 @@ class BlockWriter:
     # --- the summary ---
 
     def finish(self) -> None:
-        self._close_chunk()
+        self.close_chunk()
         self._write_record(DataEnd(data_section_crc=self._data_crc))
         summary_start = self._offset
         summary, offsets = bytearray(), []

@@ -125,6 +125,9 @@ class CycleLog(Protocol):
 
     def record(self, topic: str, t: float, payload: dict) -> None: ...
 
+    def frame(self, t: float, direction: str, msg) -> None:
+        """A python-can Message sent ("tx") or received ("rx") at t, for /can/frames."""
+
 
 class Log(CycleLog, Protocol):
     """A run's whole log (hilctl.log.RunLog, a sweep's MemoryLog), as the experiment sees it."""
@@ -145,7 +148,8 @@ class LogFactory(Protocol):
     """What makes a run's log (Experiment.run's log_type): RunLog's constructor, or one like it."""
 
     def __call__(self, path: Path, n_joints: int, with_truth: bool, metadata: dict[str, str], *,
-                 lossless: bool, extra_topics: tuple[str, ...], records: dict[str, dict[str, str]]) -> Log: ...
+                 lossless: bool, extra_topics: tuple[str, ...], records: dict[str, dict[str, str]],
+                 own_process: bool) -> Log: ...
 
 
 class Stats(Protocol):

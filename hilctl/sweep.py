@@ -53,7 +53,7 @@ class MemoryLog:
 
     def __init__(self, path: Path, n_joints: int, with_truth: bool, metadata: dict[str, str],
                  lossless: bool = False, extra_topics: tuple[str, ...] = (),
-                 records: dict[str, dict[str, str]] | None = None):
+                 records: dict[str, dict[str, str]] | None = None, own_process: bool = False):
         if not all(isinstance(k, str) and isinstance(v, str) for k, v in metadata.items()):
             raise TypeError("run log metadata must map str to str")
         self.path, self.n_joints = Path(path), int(n_joints)
@@ -91,6 +91,9 @@ class MemoryLog:
     def record(self, topic: str, t: float, payload: dict) -> None:
         if topic == TIMING_TOPIC:
             self.timing.append(payload)
+
+    def frame(self, t: float, direction: str, msg) -> None:
+        pass  # a sweep keeps no frames
 
     def writer_thread(self) -> int | None:
         return None  # written on the loop's own thread

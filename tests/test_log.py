@@ -2,10 +2,15 @@
 decoder built from the file's own schema, not only with read_log; a torn file is recovered to exactly
 its intact chunks, counted from the chunk index."""
 
+import errno
 import json
 import os
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 from conftest import wait_until
@@ -14,10 +19,11 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 import hilctl.log
+import hilctl.log_writer
 from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
 from hilctl.errors import LogError
 from hilctl.log import RunLog
-from hilctl.log_format import metadata_crc
+from hilctl.log_format import FRAMES_TOPIC, TIMING_TOPIC, metadata_crc
 from hilctl.log_reader import read_log
 from hilctl.safeio import create_exclusive
 
@@ -36,10 +42,10 @@ DT = 1e-3
 META = {"profile": "plant:\n  kind: sim\n", "version": "0.1.0", "seed": "7"}
 
 
-def write_run(path: Path, n: int, truth: bool, seed: int = 0):
+def write_run(path: Path, n: int, truth: bool, seed: int = 0, own_process: bool = False):
     """Log n cycles of random values through one reused buffer; return (log, expected values)."""
     rng = np.random.default_rng(seed)
-    log = RunLog(path, N_JOINTS, truth, META)
+    log = RunLog(path, N_JOINTS, truth, META, own_process=own_process)
     buf = np.empty((len(log.fields), N_JOINTS))
     expected = np.empty((n, *buf.shape))
     log.event(0.0, "start", "run started", f"{n} cycles")
@@ -70,11 +76,15 @@ def mcap_messages(path: Path):
     return summary, messages, metadata
 
 
+WRITERS = pytest.mark.parametrize("own_process", [False, True], ids=["thread", "process"])
+
+
+@WRITERS
 @pytest.mark.parametrize("truth", [False, True])
-def test_round_trip_through_mcap_reader(tmp_path, truth):
+def test_round_trip_through_mcap_reader(tmp_path, truth, own_process):
     n = 1500  # several 256 KiB chunks
     path = tmp_path / "sub" / "run.mcap"  # parent dirs are created
-    log, expected = write_run(path, n, truth)
+    log, expected = write_run(path, n, truth, own_process=own_process)
     fields = CYCLE_FIELDS + (TRUTH_FIELDS if truth else ())
     assert log.fields == fields and log.cycles_written == n and log.dropped == 0 and log.failed is None
 
@@ -134,7 +144,7 @@ def test_cycles_are_the_same_messages_however_the_writer_groups_them(tmp_path, m
 
     reference = tmp_path / "reference.mcap"
     reference_log, _ = write_run(reference, 300, truth=True)
-    monkeypatch.setattr(hilctl.log, "SMALL_BLOCK", small_block)
+    monkeypatch.setattr(hilctl.log_writer, "SMALL_BLOCK", small_block)
     path = tmp_path / "grouped.mcap"
     log, _ = write_run(path, 300, truth=True)
     assert messages(path, log) == messages(reference, reference_log)
@@ -251,13 +261,15 @@ def test_log_that_cannot_be_opened_raises_log_error(tmp_path):
 
 
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
-def test_disk_full_never_raises_on_the_control_thread():
-    log = RunLog(Path("/dev/full"), N_JOINTS, True, META)
+@WRITERS
+def test_disk_full_never_raises_on_the_control_thread(own_process):
+    log = RunLog(Path("/dev/full"), N_JOINTS, True, META, own_process=own_process)
     row = np.ones((len(log.fields), N_JOINTS))
     for k in range(2000):  # several chunks, so writes reach the device before close
         log.write_cycle(k, k * DT, row)
-    wait_until(lambda: log.failed is not None, what="the writer thread's failure")  # it writes in the background
-    assert isinstance(log.failed, OSError)
+    # It writes in the background; a writer process's end is seen at the next hand-over.
+    wait_until(lambda: log.write_cycle(k, k * DT, row) or log.failed is not None, what="the writer's failure")
+    assert isinstance(log.failed, OSError) and log.failed.errno == errno.ENOSPC
     log.write_cycle(2000, 2.0, row)
     log.event(2.0, "info", "still alive")
     assert log.dropped >= 2
@@ -280,8 +292,9 @@ def test_bad_input_is_refused_at_the_call():
 
 
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
-def test_disk_full_within_the_first_chunk_shows_at_close_and_keeps_the_run_error():
-    log = RunLog(Path("/dev/full"), N_JOINTS, False, {})
+@WRITERS
+def test_disk_full_within_the_first_chunk_shows_at_close_and_keeps_the_run_error(own_process):
+    log = RunLog(Path("/dev/full"), N_JOINTS, False, {}, own_process=own_process)
     log.write_cycle(0, 0.0, np.zeros((len(log.fields), N_JOINTS)))  # buffered: nothing fails yet
     with pytest.raises(LogError, match="/dev/full"):
         log.close()
@@ -291,10 +304,12 @@ def test_disk_full_within_the_first_chunk_shows_at_close_and_keeps_the_run_error
     assert any("cannot write log /dev/full" in note for note in getattr(info.value, "__notes__", []))
 
 
-def test_cycles_dropped_for_a_full_queue_are_counted_and_logged(tmp_path, monkeypatch):
+@WRITERS
+def test_cycles_dropped_for_a_full_queue_are_counted_and_logged(tmp_path, monkeypatch, own_process):
     monkeypatch.setattr("hilctl.log.MAX_QUEUED", 0)
+    monkeypatch.setattr("hilctl.log.MAX_BACKLOG_BYTES", 0)
     path = tmp_path / "run.mcap"
-    log = RunLog(path, N_JOINTS, False, {})
+    log = RunLog(path, N_JOINTS, False, {}, own_process=own_process)
     for k in range(3):
         log.write_cycle(k, k * DT, np.zeros((len(log.fields), N_JOINTS)))
     log.close()
@@ -334,3 +349,112 @@ def test_the_fixed_layout_is_the_protobuf_encoding(truth):
     assert k.tolist() == [7, 12345] and t.tolist() == [0.007, 12.345]
     np.testing.assert_array_equal(decoded, np.stack([values, values]))
     assert layout.decode([reference.SerializeToString()[:-1]]) is None  # not the layout: caller falls back
+
+
+# --- the writer in a process of its own (a run on the wall clock) ----------------------------------------
+
+
+def interleaved_run(path: Path, own_process: bool) -> RunLog:
+    """Cycles, events and two extra topics' messages interleaved as a CAN run makes them."""
+    log = RunLog(path, N_JOINTS, False, META, extra_topics=(TIMING_TOPIC, FRAMES_TOPIC),
+                 records={"motors": {"joints": "[]"}}, own_process=own_process)
+    rng = np.random.default_rng(3)
+    log.event(0.0, "info", "real-time", "SCHED_FIFO")
+    for k in range(700):
+        log.frame(k * DT, "tx", can.Message(arbitration_id=k % 7 + 1, data=k.to_bytes(2, "little"),
+                                            is_extended_id=False))
+        log.frame(k * DT, "tx", can.Message(arbitration_id=0x1FFF0000 + k, data=bytes(range(k % 65)), is_fd=True,
+                                            bitrate_switch=k % 2 == 0))  # FD payloads up to 64 bytes
+        log.frame(k * DT + 3e-4, "rx", can.Message(arbitration_id=0x11, data=bytes(8), is_extended_id=False,
+                                                   timestamp=1.7e9 + k * DT if k % 3 else 0.0))
+        log.write_cycle(k, k * DT, rng.standard_normal((len(log.fields), N_JOINTS)))
+        log.record(TIMING_TOPIC, k * DT, {"k": k, "lateness": float(rng.random())})
+        if k % 250 == 0:
+            log.event(k * DT, "info", "note", f"cycle {k}")
+    log.event(0.7, "stop", "completed", "700 cycles")
+    log.close()
+    return log
+
+
+def test_a_writer_process_writes_the_messages_a_writer_thread_writes(tmp_path):
+    def messages(path, log):  # times from the log's start: two logs start at two times
+        summary, messages, metadata = mcap_messages(path)
+        return (sorted((topic, m.log_time - log.start_ns, m.sequence, m.data) for topic, _, m in messages),
+                [(m.name, m.metadata) for m in metadata if m.name != "hilctl"],
+                sorted(ch.topic for ch in summary.channels.values()))
+
+    thread = interleaved_run(tmp_path / "thread.mcap", own_process=False)
+    process = interleaved_run(tmp_path / "process.mcap", own_process=True)
+    assert process.writer_thread() is None and process.cycles_written == 700 and process.failed is None
+    expected = messages(tmp_path / "thread.mcap", thread)
+    assert len(expected[0]) == 700 * 5 + 5
+    frames = [json.loads(data) for topic, _, _, data in expected[0] if topic == FRAMES_TOPIC]
+    assert {"id": 0x1FFF0000 + 64, "dlc": 64, "extended": True, "fd": True, "brs": True}.items() <= next(
+        f for f in frames if f["id"] == 0x1FFF0000 + 64).items()
+    assert sum("rx_timestamp" in f for f in frames) == sum(1 for k in range(700) if k % 3)
+    assert messages(tmp_path / "process.mcap", process) == expected
+    assert read_log(tmp_path / "process.mcap").complete
+
+
+def test_a_record_on_a_topic_the_log_does_not_have_is_refused_at_the_call(tmp_path):
+    log = RunLog(tmp_path / "run.mcap", N_JOINTS, False, {}, extra_topics=(TIMING_TOPIC,))
+    with pytest.raises(ValueError, match="/can/frames is not one of this log's topics"):
+        log.record(FRAMES_TOPIC, 0.0, {})
+    log.close()
+
+
+KILLED_RUN = """
+import os, signal, sys
+import numpy as np
+from hilctl.log import RunLog
+log = RunLog(sys.argv[1], 6, False, {}, own_process=True)
+log.event(0.0, "start", "run started")
+for k in range(40):  # 40 cycles of 12 x 6 doubles: within any pipe's capacity, so all handed over
+    log.write_cycle(k, k * 1e-3, np.full((12, 6), float(k)))
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def test_a_killed_run_keeps_every_cycle_it_handed_to_its_writer_process(tmp_path):
+    """The writer process outlives a SIGKILLed run: it writes out the chunk being filled and leaves the
+    summary off, so the log reads as cut short (what `hilctl report` says of a killed run) with every
+    cycle; a writer thread would have lost that chunk with the process."""
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.run([sys.executable, "-c", KILLED_RUN, str(path)], capture_output=True, timeout=120)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    def written():
+        try:
+            data = read_log(path)
+        except LogError:  # the writer has not written its header yet
+            return None
+        return data.k.size == 40 and data
+
+    log = wait_until(written, what="the writer's last chunk")
+    assert not log.complete and log.k.tolist() == list(range(40))
+    assert np.array_equal(log.fields["tau_applied"][:, 0], np.arange(40.0))
+    assert [e["kind"] for e in log.events] == ["start"]
+
+
+def test_a_writer_process_ignores_the_signals_that_end_a_run(tmp_path):
+    """A Ctrl-C, a hang-up or a SIGTERM to every process of the run: the run stops itself and closes its log,
+    which the writer must still be there to finish."""
+    path = tmp_path / "run.mcap"
+    log = RunLog(path, N_JOINTS, False, {}, own_process=True)
+    wait_until(lambda: path.stat().st_size > 0, what="the header on disk (the writer's handlers set)")
+    for sig in (signal.SIGINT, signal.SIGHUP, signal.SIGTERM):
+        os.kill(log._writer.proc.pid, sig)
+    for k in range(10):
+        log.write_cycle(k, k * DT, np.zeros((len(log.fields), N_JOINTS)))
+    log.close()
+    assert log.failed is None and read_log(path).k.tolist() == list(range(10))
+
+
+def test_a_writer_process_that_dies_is_the_runs_log_error(tmp_path):
+    path = tmp_path / "run.mcap"
+    log = RunLog(path, N_JOINTS, False, {}, own_process=True)
+    log._writer.proc.kill()
+    row = np.zeros((len(log.fields), N_JOINTS))
+    wait_until(lambda: log.write_cycle(0, 0.0, row) or log.failed is not None, what="the writer's end seen")
+    assert "the log writer process failed (killed by signal 9)" in str(log.failed)
+    with pytest.raises(LogError, match=r"cannot write log .*run.mcap: the log writer process failed \(killed"):
+        log.close()

@@ -310,6 +310,46 @@ def test_a_full_log_destination_stops_a_can_run_safely(tmp_path, monkeypatch):
     assert len(log.k) < stopped_after
 
 
+def log_writer_processes() -> list[int]:
+    """This process's children that are log writers (`python -m hilctl.log_writer`)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes().split(b"\0")
+        except (OSError, ValueError):
+            continue  # not a process, or gone
+        if int(stat.rsplit(")", 1)[1].split()[1]) == os.getpid() and b"hilctl.log_writer" in cmdline:
+            found.append(int(entry.name))
+    return found
+
+
+@pytest.mark.wallclock
+def test_a_log_writer_process_that_dies_stops_a_can_run_safely(tmp_path):
+    """A run on the wall clock writes its log from a process of its own. Killed mid-run (here at the first
+    progress report, 1 s in), it is the run's log error: the loop stops the run and disables every motor, and
+    the error says how the run ended (the log cannot)."""
+    lp = load_profile("canbus", [f"log.dir={tmp_path}", "duration_s=10", "rate_hz=100", "bus.reply_timeout_s=null",
+                                 "safety.max_stale_cycles=10", "driver.params.watchdog_s=10"])
+    exp = Experiment(lp, "e-e-nftsmc", emulate="thread")
+    killed = []
+
+    def kill_the_writer(k: int) -> None:
+        if not killed:
+            (writer,) = log_writer_processes()
+            os.kill(writer, signal.SIGKILL)
+            killed.append(k)
+
+    with pytest.raises(RunLogFailed) as info:
+        exp.run(kill_the_writer)
+    message = str(info.value)
+    assert "the log writer process failed (killed by signal 9)" in message, message
+    assert "the run was stopped after" in message and "\n" not in message and info.value.exit_code == 1
+    assert int(re.search(r"stopped after (\d+) cycles", message)[1]) < 1000
+    arm = exp.session.arm
+    assert not any(arm.enabled(j) for j in range(N)) and arm.watchdog_trips == 0
+
+
 @pytest.mark.skipif(not hasattr(__import__("resource"), "RLIMIT_FSIZE"), reason="needs RLIMIT_FSIZE")
 def test_a_log_file_that_cannot_grow_stops_the_run_with_the_reason_on_screen(tmp_path):
     """The run's file-size limit (RLIMIT_FSIZE, 400 kB) stands in for a full disk in a real `hilctl run`:
