@@ -13,6 +13,7 @@ import errno
 import fcntl
 import os
 import queue
+import select
 import subprocess
 import sys
 import tempfile
@@ -42,6 +43,7 @@ POLL_S, POLL_LOSSLESS_S = 0.0005, 0.02
 # What the pipe to a writer process may hold before the run holds the rest itself (1 MiB is Linux's
 # default ceiling for an unprivileged process; ≈ 0.4 s at 1 kHz on CAN FD).
 PIPE_BYTES = 1 << 20
+START_TIMEOUT_S = 60.0  # for the writer process to start: generous, for a slow machine's first imports
 # What the run holds beyond that (≈ 25 s at 1 kHz on CAN FD) before a cycle is dropped and counted.
 MAX_BACKLOG_BYTES = 64 << 20
 # fmt: on
@@ -258,7 +260,7 @@ class _WriterProcess:
             os.set_blocking(self._pipe, False)
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "hilctl.log_writer", str(read), str(stream.fileno())],
-                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=self._stderr,
+                stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=self._stderr,
                 pass_fds=(read, stream.fileno()),
                 start_new_session=True)  # a Ctrl-C at the terminal is the run's: it ends the log itself
         except BaseException:
@@ -268,6 +270,19 @@ class _WriterProcess:
             os.close(read)
             stream.close()  # the writer's copy is the one that writes
         self._send()
+        self._wait_ready()
+
+    def _wait_ready(self) -> None:
+        """Until the writer has started and written the log's header. Its start (an interpreter, NumPy and
+        the MCAP writer imported: ≈ 0.15 s of CPU) is over before the first cycle, which on a loaded machine
+        or under a CPU quota it would otherwise delay."""
+        with self.proc.stdout as ready:
+            if not select.select([ready], [], [], START_TIMEOUT_S)[0]:
+                self.proc.kill()
+                self.log.failed = ChildProcessError(
+                    errno.ETIMEDOUT, f"the log writer process did not start within {START_TIMEOUT_S:g} s")
+            elif not ready.read(1):  # it ended first
+                self._ended()
 
     def thread_id(self) -> int | None:
         return None  # none of this process's: it shares no interpreter with the loop

@@ -55,6 +55,7 @@ SMALL_BLOCK = 16
 # The writer process reads the pipe this often: its wake-ups cost the run nothing but CPU time, and a
 # few cycles a read go in fewer, larger writes.
 PROCESS_POLL_S = 0.005
+NICENESS = 19
 # A pipe frame: kind, extra topic's index, payload length, k (END: the run's dropped count), t.
 FRAME = struct.Struct("<BBIqd")
 SPEC, CYCLE, RECORD, EVENT, END, CAN_FRAME = range(6)
@@ -295,12 +296,16 @@ def main(argv: list[str]) -> int:
     # Ctrl-C, a terminal's hang-up or a service manager's SIGTERM to the whole group must not end it first.
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
+    # The CPU is the loop's and the arm's first: with a core or less to share, a writer at their priority
+    # took slices they were waiting for. It has a backlog to catch up in, and the run's end to finish in.
+    os.nice(NICENESS)
     pipe_fd, file_fd = int(argv[0]), int(argv[1])
     stream = os.fdopen(file_fd, "wb")
     log = None
     try:
         items = PipeItems(pipe_fd)
         log = LogFile(stream, items.spec)
+        os.write(sys.stdout.fileno(), b"r")  # ready: the run may start its cycles
         t = log.write_items(items.get, items.get_nowait)
         log.finish(items.dropped or 0, t)
         return 0

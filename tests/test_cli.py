@@ -209,6 +209,13 @@ def test_sim_run_prints_a_per_joint_table_and_the_log_path(sim_run):
     assert re.search(rf"log: {re.escape(str(path))} \(200 cycles\)", out), out
 
 
+def test_sim_run_ends_its_progress_line_at_the_runs_end(sim_run):
+    """Off a terminal the progress line is printed once, at the end: the run's name, all of it done, and its
+    simulated time (200 cycles at 1 kHz)."""
+    call, _ = sim_run
+    assert re.search(r"^sim · e-e-nftsmc [ ━]+ 100% t = 0\.20 s \d+:\d\d:\d\d$", call.out, re.M), call.out
+
+
 def test_sim_run_logs_200_cycles(sim_run):
     _, log_dir = sim_run
     (path,) = logs_in(log_dir)
