@@ -279,6 +279,7 @@ class _WriterProcess:
         with self.proc.stdout as ready:
             if not select.select([ready], [], [], START_TIMEOUT_S)[0]:
                 self.proc.kill()
+                self.proc.wait()
                 self.log.failed = ChildProcessError(
                     errno.ETIMEDOUT, f"the log writer process did not start within {START_TIMEOUT_S:g} s")
             elif not ready.read(1):  # it ended first
@@ -324,7 +325,9 @@ class _WriterProcess:
             os.set_blocking(self._pipe, True)
         try:
             while self._pending:
-                sent = os.write(self._pipe, self._pending)
+                # A copy of what the pipe can take: the write lets go of the interpreter, and a bytearray
+                # that a write holds cannot grow meanwhile.
+                sent = os.write(self._pipe, self._pending[:PIPE_BYTES])
                 del self._pending[:sent]
                 if not wait:
                     break
@@ -341,14 +344,15 @@ class _WriterProcess:
         """The writer has exited: its reason is the run's log error."""
         code = self.proc.wait()
         self._stderr.seek(0)
-        line = self._stderr.read().decode(errors="replace").strip().splitlines()[-1:]
-        number, _, reason = (line[0] if line else "").partition("\t")
-        if code == 0 and not line:
+        lines = self._stderr.read().decode(errors="replace").strip().splitlines()
+        if code == 0 and not lines:
             return
+        last = lines[-1] if lines else ""  # its own "errno<TAB>reason", or the end of a traceback
+        number, tab, reason = last.partition("\t")
         if number.isdigit() and int(number):
             self.log.failed = OSError(int(number), reason)
         else:
-            why = reason or (f"exit status {code}" if code >= 0 else f"killed by signal {-code}")
+            why = (reason if tab else last) or (f"exit status {code}" if code >= 0 else f"killed by signal {-code}")
             self.log.failed = ChildProcessError(errno.ECHILD, f"the log writer process failed ({why})")
 
     def close(self) -> None:
