@@ -16,6 +16,7 @@ import orjson
 import pytest
 import yaml
 from cli_calls import HILCTL, hilctl, logs_in, ok, sole_error_line, start, wait_for_log
+from conftest import wait_until
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 
@@ -214,6 +215,32 @@ def test_sim_run_ends_its_progress_line_at_the_runs_end(sim_run):
     simulated time (200 cycles at 1 kHz)."""
     call, _ = sim_run
     assert re.search(r"^sim · e-e-nftsmc [ ━]+ 100% t = 0\.20 s \d+:\d\d:\d\d$", call.out, re.M), call.out
+
+
+@pytest.mark.parametrize("width", [120, 50])
+def test_on_a_terminal_the_progress_line_is_redrawn_in_place_within_its_width(monkeypatch, width):
+    """On a terminal the line is redrawn where it stands (a carriage return, the line, the rest of it
+    cleared), never wider than the terminal: a wider one would wrap and each redraw start a new line."""
+    import io
+
+    from rich.console import Console
+
+    import hilctl.cli_app
+
+    out = io.StringIO()
+    monkeypatch.setattr(hilctl.cli_app, "console", Console(file=out, force_terminal=True, width=width))
+    monkeypatch.setattr(hilctl.cli_app.RunProgress, "REDRAW_S", 0.001)
+    with hilctl.cli_app.RunProgress("canbus-fd · e-e-nftsmc", 10_000, 1e-3) as progress:
+        progress.update(4_500)
+        wait_until(lambda: " 45% " in out.getvalue(), what="a redraw after the update")
+        progress.update(10_000)
+    draws = out.getvalue().split("\r")[1:]
+    assert draws[-1].endswith("\x1b[K\n") and all(d.endswith("\x1b[K") for d in draws[:-1])
+    visible = [re.sub(r"\x1b\[[0-9;]*[mK]", "", d).rstrip("\n") for d in draws]
+    assert all(len(v) <= width for v in visible), visible
+    halfway = next(v for v in visible if " 45% " in v)
+    assert re.fullmatch(r"canbus-fd · e-e-nftsmc ━* +45% t = 4\.50 s 0:00:\d\d", halfway), halfway
+    assert re.fullmatch(r"canbus-fd · e-e-nftsmc ━* 100% t = 10\.00 s 0:00:\d\d", visible[-1]), visible[-1]
 
 
 def test_sim_run_logs_200_cycles(sim_run):
