@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import typer
+from rich.cells import cell_len, set_cell_size
 from rich.console import Console
 from typer.core import TyperGroup
 
@@ -153,9 +154,10 @@ class RunProgress:
     REDRAW_S, WIDTH = 0.5, 40
 
     def __init__(self, description: str, total: int, dt: float):
-        self.description, self.total, self.dt = description, max(1, int(total)), dt
+        """description: plain text (not Rich markup)."""
+        self.description, self.total, self.dt = plain(description), max(1, int(total)), dt
         self._k, self._started = 0, time.monotonic()
-        self._color = console.is_terminal and not console.no_color
+        self._color = console.is_terminal and console.color_system is not None and not console.no_color
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._redraw, name="hilctl progress", daemon=True)
 
@@ -190,15 +192,20 @@ class RunProgress:
         elapsed = int(time.monotonic() - self._started)
         figures = (f"{100 * done:3.0f}% t = {k * self.dt:.2f} s "
                    f"{elapsed // 3600}:{elapsed // 60 % 60:02d}:{elapsed % 60:02d}")
-        # On one line of the terminal, or the redraw would start a new one each time.
-        width = max(0, min(self.WIDTH, console.width - len(self.description) - len(figures) - 3))
+        # On one line of the terminal, or the redraw would start a new one each time: the bar shrinks
+        # first, then the description.
+        room = console.width - cell_len(figures) - 3
+        description = self.description
+        if cell_len(description) > room:
+            description = set_cell_size(description, max(0, room - 1)) + "…"
+        width = max(0, min(self.WIDTH, room - cell_len(description)))
         filled = round(done * width)
         bar, rest = "━" * filled, "━" * (width - filled)
         if self._color:  # Rich's colours: bold, pink, grey
-            description = f"\x1b[1m{self.description}\x1b[0m"
+            description = f"\x1b[1m{description}\x1b[0m"
             bar, rest = f"\x1b[38;5;197m{bar}", f"\x1b[38;5;237m{rest}\x1b[0m"
         else:
-            description, rest = self.description, " " * len(rest)
+            rest = " " * len(rest)
         return f"{description} {bar}{rest} {figures}"
 
 

@@ -69,7 +69,7 @@ def identify_command(profile: str, out: Path, set_: list[str], emulate: bool, ye
         checkpoint()
         if exp.plant_kind.on_bus:
             preflight(exp, yes)
-        with RunProgress(f"{shown(lp.source.stem)} · {what}", exp.n_cycles, exp.dt) as progress:
+        with RunProgress(f"{lp.source.stem} · {what}", exp.n_cycles, exp.dt) as progress:
             result = ident.run_logged(exp, what, progress.update)
             progress.update(result.outcome.cycles)
         console.print(f"log: [bold]{shown(result.log_path)}[/bold] ({result.outcome.cycles} cycles)", soft_wrap=True)

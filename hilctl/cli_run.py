@@ -115,7 +115,7 @@ def _run_all(lp, experiments, yes: bool) -> tuple[list, bool]:
         checkpoint()
         if exp.plant_kind.on_bus:
             preflight(exp, yes)
-        with RunProgress(f"{shown(lp.source.stem)} · {exp.controller}", exp.n_cycles, exp.dt) as progress:
+        with RunProgress(f"{lp.source.stem} · {exp.controller}", exp.n_cycles, exp.dt) as progress:
             result = exp.run(progress.update)
             progress.update(result.outcome.cycles)
         _print_summary(result)

@@ -13,6 +13,7 @@ import errno
 import fcntl
 import os
 import queue
+import re
 import select
 import subprocess
 import sys
@@ -44,6 +45,11 @@ POLL_S, POLL_LOSSLESS_S = 0.0005, 0.02
 # default ceiling for an unprivileged process; ≈ 0.4 s at 1 kHz on CAN FD).
 PIPE_BYTES = 1 << 20
 START_TIMEOUT_S = 60.0  # for the writer process to start: generous, for a slow machine's first imports
+# A writer process that takes nothing for this long, where the run waits for it (its close), is stopped:
+# the run's close must end (it runs with Ctrl-C held) and say why.
+STALL_TIMEOUT_S = 60.0
+WRITE_BYTES = 64 << 10  # the most one write to the pipe takes (a copy: see _send)
+REPORT = re.compile(r"^\d+\t")  # the writer process's report of its failure: errno, a tab, the reason
 # What the run holds beyond that (≈ 25 s at 1 kHz on CAN FD) before a cycle is dropped and counted.
 MAX_BACKLOG_BYTES = 64 << 20
 # fmt: on
@@ -88,6 +94,8 @@ class RunLog:
             spec = LogSpec(self.fields, self.n_joints, dict(metadata), dict(records or {}), self.extra_topics,
                            self.start_ns)
             self._writer = (_WriterProcess if own_process else _WriterThread)(self, stream, spec)
+            if self.failed is not None:  # a writer process that never started: before anything is enabled
+                raise self.failed
         except OSError as exc:
             if "stream" in locals():
                 stream.close()
@@ -252,25 +260,31 @@ class _WriterProcess:
         self._cycles = 0
         self._stderr = tempfile.TemporaryFile()
         read, self._pipe = os.pipe()
+        # The child's own fds: numbers of 3 and up, whatever this process has open. A run started with
+        # its stdin closed has the log's file as fd 0, which the child's stdin would replace.
+        given = []
         try:
+            given = [fcntl.fcntl(fd, fcntl.F_DUPFD_CLOEXEC, 3) for fd in (read, stream.fileno())]
             try:
                 fcntl.fcntl(self._pipe, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
             except OSError:
                 pass  # a lower ceiling: the backlog here takes the rest
             os.set_blocking(self._pipe, False)
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "hilctl.log_writer", str(read), str(stream.fileno())],
-                stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=self._stderr,
-                pass_fds=(read, stream.fileno()),
+                [sys.executable, "-m", "hilctl.log_writer", *map(str, given)],
+                stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=self._stderr, pass_fds=given,
                 start_new_session=True)  # a Ctrl-C at the terminal is the run's: it ends the log itself
         except BaseException:
             os.close(self._pipe)
+            self._stderr.close()
             raise
         finally:
-            os.close(read)
+            for fd in (read, *given):
+                os.close(fd)
             stream.close()  # the writer's copy is the one that writes
-        self._send()
-        self._wait_ready()
+        self._send(wait=True)  # the spec whole: the writer reads it first
+        if self.log.failed is None:
+            self._wait_ready()
 
     def _wait_ready(self) -> None:
         """Until the writer has started and written the log's header. Its start (an interpreter, NumPy and
@@ -283,7 +297,7 @@ class _WriterProcess:
                 self.log.failed = ChildProcessError(
                     errno.ETIMEDOUT, f"the log writer process did not start within {START_TIMEOUT_S:g} s")
             elif not ready.read(1):  # it ended first
-                self._ended()
+                self._ended(expected=False)
 
     def thread_id(self) -> int | None:
         return None  # none of this process's: it shares no interpreter with the loop
@@ -321,39 +335,58 @@ class _WriterProcess:
         self._pending += can_frame(t, direction, msg)
 
     def _send(self, wait: bool = False) -> None:
-        if wait:
-            os.set_blocking(self._pipe, True)
+        """What is pending into the pipe: as much as it takes now, or (wait) all of it, unless the writer
+        takes nothing for STALL_TIMEOUT_S."""
         try:
             while self._pending:
-                # A copy of what the pipe can take: the write lets go of the interpreter, and a bytearray
-                # that a write holds cannot grow meanwhile.
-                sent = os.write(self._pipe, self._pending[:PIPE_BYTES])
+                if wait and not select.select([], [self._pipe], [], STALL_TIMEOUT_S)[1]:
+                    self._stalled()
+                    return
+                try:
+                    # A copy of a slice: the write lets go of the interpreter, and a bytearray that a
+                    # write holds cannot grow meanwhile.
+                    sent = os.write(self._pipe, self._pending[:WRITE_BYTES])
+                except BlockingIOError:
+                    sent = 0  # the pipe is full: the rest goes with a later cycle, or when it has room
                 del self._pending[:sent]
                 if not wait:
                     break
-        except BlockingIOError:
-            pass  # the pipe is full: the rest goes with a later cycle
         except BrokenPipeError:
             self._pending.clear()
-            self._ended()
-        finally:
-            if wait:
-                os.set_blocking(self._pipe, False)
+            self._ended(expected=False)
 
-    def _ended(self) -> None:
-        """The writer has exited: its reason is the run's log error."""
-        code = self.proc.wait()
+    def _stalled(self) -> None:
+        self.proc.kill()
+        self.proc.wait()
+        self._pending.clear()
+        self.log.failed = ChildProcessError(
+            errno.ETIMEDOUT, f"the log writer process took nothing for {STALL_TIMEOUT_S:g} s and was stopped")
+
+    def _ended(self, expected: bool, timeout: float | None = None) -> None:
+        """The writer has exited (or will, within timeout): unless it finished the log (expected, status
+        0), the reason it gave is the run's log error."""
+        try:
+            code = self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self._stalled()
+            return
+        if code == 0 and expected:
+            return
         self._stderr.seek(0)
         lines = self._stderr.read().decode(errors="replace").strip().splitlines()
-        if code == 0 and not lines:
-            return
-        last = lines[-1] if lines else ""  # its own "errno<TAB>reason", or the end of a traceback
-        number, tab, reason = last.partition("\t")
-        if number.isdigit() and int(number):
-            self.log.failed = OSError(int(number), reason)
+        own = [line for line in lines if REPORT.match(line)]  # its report, among any warnings printed
+        if own:
+            number, _, reason = own[-1].partition("\t")
+            if int(number):
+                self.log.failed = OSError(int(number), reason)
+                return
         else:
-            why = (reason if tab else last) or (f"exit status {code}" if code >= 0 else f"killed by signal {-code}")
-            self.log.failed = ChildProcessError(errno.ECHILD, f"the log writer process failed ({why})")
+            reason = lines[-1] if lines else ""  # the end of a traceback, if anything
+        if code == 0:
+            why = "it ended before the run did"
+        else:
+            why = reason or (f"exit status {code}" if code > 0 else f"killed by signal {-code}")
+        self.log.failed = ChildProcessError(errno.ECHILD, f"the log writer process failed ({why})")
 
     def close(self) -> None:
         if self.log.failed is None:
@@ -361,5 +394,5 @@ class _WriterProcess:
             self._send(wait=True)
         os.close(self._pipe)
         if self.log.failed is None:
-            self._ended()
+            self._ended(expected=True, timeout=STALL_TIMEOUT_S)
         self._stderr.close()

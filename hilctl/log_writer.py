@@ -298,6 +298,10 @@ def main(argv: list[str]) -> int:
         signal.signal(sig, signal.SIG_IGN)
     # The CPU is the loop's and the arm's first: with a core or less to share, a writer at their priority
     # took slices they were waiting for. It has a backlog to catch up in, and the run's end to finish in.
+    try:  # an ordinary process's policy first: one started under SCHED_FIFO (chrt) would ignore its niceness
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
     os.nice(NICENESS)
     pipe_fd, file_fd = int(argv[0]), int(argv[1])
     stream = os.fdopen(file_fd, "wb")

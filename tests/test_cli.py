@@ -217,8 +217,9 @@ def test_sim_run_ends_its_progress_line_at_the_runs_end(sim_run):
     assert re.search(r"^sim · e-e-nftsmc [ ━]+ 100% t = 0\.20 s \d+:\d\d:\d\d$", call.out, re.M), call.out
 
 
-@pytest.mark.parametrize("width", [120, 50])
-def test_on_a_terminal_the_progress_line_is_redrawn_in_place_within_its_width(monkeypatch, width):
+@pytest.mark.parametrize(("width", "description"), [(120, "canbus-fd · e-e-nftsmc"), (50, "canbus-fd · e-e-nftsmc"),
+                                                    (40, r"canbus-fd · [\w-]*…")])  # too narrow: the name cut
+def test_on_a_terminal_the_progress_line_is_redrawn_in_place_within_its_width(monkeypatch, width, description):
     """On a terminal the line is redrawn where it stands (a carriage return, the line, the rest of it
     cleared), never wider than the terminal: a wider one would wrap and each redraw start a new line."""
     import io
@@ -239,8 +240,8 @@ def test_on_a_terminal_the_progress_line_is_redrawn_in_place_within_its_width(mo
     visible = [re.sub(r"\x1b\[[0-9;]*[mK]", "", d).rstrip("\n") for d in draws]
     assert all(len(v) <= width for v in visible), visible
     halfway = next(v for v in visible if " 45% " in v)
-    assert re.fullmatch(r"canbus-fd · e-e-nftsmc ━* +45% t = 4\.50 s 0:00:\d\d", halfway), halfway
-    assert re.fullmatch(r"canbus-fd · e-e-nftsmc ━* 100% t = 10\.00 s 0:00:\d\d", visible[-1]), visible[-1]
+    assert re.fullmatch(rf"{description} ━* +45% t = 4\.50 s 0:00:\d\d", halfway), halfway
+    assert re.fullmatch(rf"{description} ━* 100% t = 10\.00 s 0:00:\d\d", visible[-1]), visible[-1]
 
 
 def test_sim_run_logs_200_cycles(sim_run):

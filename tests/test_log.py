@@ -458,3 +458,46 @@ def test_a_writer_process_that_dies_is_the_runs_log_error(tmp_path):
     assert "the log writer process failed (killed by signal 9)" in str(log.failed)
     with pytest.raises(LogError, match=r"cannot write log .*run.mcap: the log writer process failed \(killed"):
         log.close()
+
+
+WITH_STDIN_CLOSED = """
+import sys
+import numpy as np
+from hilctl.log import RunLog
+log = RunLog(sys.argv[1], 6, False, {}, own_process=True)  # its file is fd 0: stdin is closed
+for k in range(20):
+    log.write_cycle(k, k * 1e-3, np.zeros((12, 6)))
+log.close()
+"""
+
+
+def test_a_run_started_with_its_stdin_closed_still_writes_its_log(tmp_path):
+    """The log's file is then fd 0, which the writer process's own stdin would replace."""
+    path = tmp_path / "run.mcap"
+    proc = subprocess.run([sys.executable, "-c", WITH_STDIN_CLOSED, str(path)], stdin=subprocess.DEVNULL,
+                          capture_output=True, timeout=120, preexec_fn=lambda: os.close(0))
+    assert proc.returncode == 0, proc.stderr
+    assert read_log(path).k.tolist() == list(range(20))
+
+
+def test_metadata_bigger_than_the_pipe_reaches_the_writer_process(tmp_path, monkeypatch):
+    monkeypatch.setattr("hilctl.log.PIPE_BYTES", 4096)  # the least a pipe holds: one page
+    metadata = {"profile": "x" * 200_000}
+    log = RunLog(tmp_path / "run.mcap", N_JOINTS, False, metadata, own_process=True)
+    log.write_cycle(0, 0.0, np.zeros((len(log.fields), N_JOINTS)))
+    log.close()
+    assert read_log(tmp_path / "run.mcap").metadata == metadata
+
+
+def test_a_writer_process_that_takes_nothing_is_stopped_at_close_and_named(tmp_path, monkeypatch):
+    """close() runs with Ctrl-C held: a writer stopped (here SIGSTOP) or stuck on its disk must not hold it
+    for ever."""
+    monkeypatch.setattr("hilctl.log.PIPE_BYTES", 4096)
+    monkeypatch.setattr("hilctl.log.STALL_TIMEOUT_S", 1.0)
+    log = RunLog(tmp_path / "run.mcap", N_JOINTS, False, {}, own_process=True)
+    os.kill(log._writer.proc.pid, signal.SIGSTOP)
+    for k in range(200):  # more than the pipe holds: the rest waits here
+        log.write_cycle(k, k * DT, np.zeros((len(log.fields), N_JOINTS)))
+    with pytest.raises(LogError, match=r"the log writer process took nothing for 1 s and was stopped"):
+        log.close()
+    assert log._writer.proc.returncode == -signal.SIGKILL
