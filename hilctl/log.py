@@ -114,11 +114,10 @@ class RunLog:
         if self.failed is not None or self._closed or not self._writer.room_for_a_cycle():
             self.dropped += 1
             return
-        # A copy, since the caller reuses its buffer.
-        rows = np.array(values, dtype=np.float64, order="C")
+        rows = np.asarray(values, dtype=np.float64)
         if rows.shape != self._shape:
             raise ValueError(f"write_cycle expects shape {self._shape}, got {rows.shape}")
-        self._writer.cycle(int(k), float(t), rows)
+        self._writer.cycle(int(k), float(t), rows)  # the writer takes its copy: the caller reuses its buffer
 
     def event(self, t: float, kind: str, reason: str = "", detail: str = "") -> None:
         if kind not in EVENT_KINDS:
@@ -201,7 +200,7 @@ class _WriterThread:
         return self._queue.qsize() < MAX_QUEUED
 
     def cycle(self, k: int, t: float, rows: np.ndarray) -> None:
-        self._queue.put((k, t, rows))
+        self._queue.put((k, t, np.array(rows, order="C")))
 
     def cycles(self, k: np.ndarray, t: np.ndarray, values: np.ndarray) -> None:
         for at in range(0, len(values), BLOCK):
