@@ -17,6 +17,7 @@ kept in memory (MemoryLog) when there are no logs.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import multiprocessing
 import os
@@ -225,12 +226,15 @@ def run_sweep(sweep: Sweep, folder: Folder, no_logs: bool = False, backend: str 
                 return
             point = by_id[result.id]
             row = result.row(point, len(sweep.joints), sweep.draws)
-            table_csv.writerow(row)
-            table.flush()
-            timing_csv.writerow([result.id, f"{result.wall_s:.3f}", f"{result.cpu_s:.3f}", repr(result.simulated_s),
-                                 result.worker])
-            timing.flush()
-            rows[result.id] = row
+            # Written and counted as one step: a Ctrl-C between the row and `rows` would have the row
+            # recorded again by the interrupted sweep's last look at its finished points.
+            with _interrupts_held():
+                table_csv.writerow(row)
+                table.flush()
+                timing_csv.writerow([result.id, f"{result.wall_s:.3f}", f"{result.cpu_s:.3f}",
+                                     repr(result.simulated_s), result.worker])
+                timing.flush()
+                rows[result.id] = row
             outcome.ran += 1
             outcome.faulted += result.fault
             outcome.simulated_s += result.simulated_s
@@ -252,6 +256,27 @@ def run_sweep(sweep: Sweep, folder: Folder, no_logs: bool = False, backend: str 
     if len(rows) == len(sweep.points):
         write_table(folder.path / TABLE, folder.header, sorted(rows.values(), key=lambda r: by_id[r[0]].index))
     return outcome
+
+
+@contextlib.contextmanager
+def _interrupts_held():
+    """SIGINT and SIGTERM wait until the block is over, then act as they would have (on the main thread;
+    elsewhere they never arrive)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[int] = []
+    previous = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, signal.SIG_DFL if handler is None else handler)  # None: not set from Python
+        for s in held:
+            if callable(previous[s]):
+                previous[s](s, None)
+            elif previous[s] == signal.SIG_DFL:
+                signal.raise_signal(s)
 
 
 def _run_local(tasks: list[Task], workers: int, record: Callable[[PointResult], None]) -> None:

@@ -347,6 +347,47 @@ def test_an_interrupted_sweep_keeps_its_finished_points_and_resumes(tmp_path):
     assert results.read_bytes() == (tmp_path / "straight" / "results.csv").read_bytes()
 
 
+def test_ctrl_c_while_a_row_is_written_records_it_once(tmp_path, monkeypatch):
+    """SIGINT landing just after a finished point's row reached the table: the interrupted sweep's last
+    look at its finished points must not write that row a second time."""
+    import hilctl.sweep as sweep_module
+    from hilctl.sweep import run_sweep
+    from hilctl.sweep_folder import TABLE, open_folder
+
+    class InterruptedAtFirstFlush:
+        def __init__(self, f):
+            self.f, self.sent = f, False
+
+        def __getattr__(self, name):
+            return getattr(self.f, name)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+        def flush(self):
+            self.f.flush()
+            if not self.sent:
+                self.sent = True
+                os.kill(os.getpid(), signal.SIGINT)
+
+    def opened(path, *args, **kwargs):
+        f = open(path, *args, **kwargs)
+        return InterruptedAtFirstFlush(f) if Path(path).name == TABLE else f
+
+    sweep = plan(spec(seeds="3", controllers=["nftsmc"]))
+    folder = open_folder(sweep, tmp_path / "sweep", no_logs=True)
+    monkeypatch.setattr(sweep_module, "open", opened, raising=False)
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(sweep, folder, no_logs=True, workers=1)
+    folder.lock.close()
+    ids = [r["point"] for r in table(tmp_path / "sweep")]
+    assert len(ids) >= 1 and len(ids) == len(set(ids)), ids
+    assert timing_rows(tmp_path / "sweep") == len(ids)
+
+
 def test_a_killed_sweep_leaves_no_workers_behind_and_resumes(tmp_path):
     """SIGKILL to the sweep's own process: its workers end by themselves, the rows written stay, and the
     same command runs the rest."""
