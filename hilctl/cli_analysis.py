@@ -13,6 +13,7 @@ from hilctl.cli_app import (
     StrategyName,
     app,
     checkpoint,
+    compiled_on_two_cores,
     console,
     err_console,
     interrupt_state,
@@ -220,7 +221,12 @@ def sweep(
             raise HilctlError("--replay takes the recording's own profile: drop --profile")
         plan_ = plan_replay(spec, replay, max_points)
     else:
-        plan_ = plan(spec, max_points)
+        from hilctl.profile import load_profile
+
+        # Planning builds each point's Experiment: the first compiles the kernels, whose types are those of
+        # any simulated profile, the shipped one's.
+        with compiled_on_two_cores(load_profile("sim")):
+            plan_ = plan(spec, max_points)
     folder = open_folder(plan_, out, no_logs)
     todo = len(plan_.points) - len(folder.finished)
     n_workers = min(workers or default_workers(), todo)

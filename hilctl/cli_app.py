@@ -9,6 +9,7 @@ import signal
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import typer
@@ -111,6 +112,31 @@ def interruptible(command):
             say_interrupted()
             raise typer.Exit(130) from None
     return wrapper
+
+
+@contextmanager
+def compiled_on_two_cores(lp):
+    """Around a command's first Experiment: on the first run after an install it says it compiles, and a
+    simulated arm's kernels compile in a second process meanwhile (hilctl.builders.compile_plant_beside),
+    which ends with the block."""
+    from hilctl.jit import cache_is_cold
+
+    if not cache_is_cold():
+        yield
+        return
+    console.print("[dim]First run after installing: compiling the control kernels and the dynamics "
+                  "(≈ 20 s, once).[/dim]")
+    helper = None
+    if lp.profile.plant.kind == "sim":
+        from hilctl.builders import compile_plant_beside
+
+        helper = compile_plant_beside(lp)
+    try:
+        yield
+    finally:
+        if helper is not None:
+            helper.kill()
+            helper.wait()
 
 
 def checkpoint() -> None:

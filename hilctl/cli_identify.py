@@ -8,7 +8,17 @@ from pathlib import Path
 
 import typer
 
-from hilctl.cli_app import RunProgress, app, checkpoint, console, err_console, interrupt_state, interruptible, stop_on
+from hilctl.cli_app import (
+    RunProgress,
+    app,
+    checkpoint,
+    compiled_on_two_cores,
+    console,
+    err_console,
+    interrupt_state,
+    interruptible,
+    stop_on,
+)
 from hilctl.cli_run import preflight
 from hilctl.errors import HilctlError
 from hilctl.text import shown
@@ -60,7 +70,8 @@ def identify_command(profile: str, out: Path, set_: list[str], emulate: bool, ye
                   f"{plan.base.count} base parameters; cond(Y_b) = {plan.excitation.condition:.1f}")
     runs = (("identify", plan.lp, plan.excitation.trajectory), ("validate", plan.lp_validation,
                                                                 plan.validation.trajectory))
-    experiments = [(what, ident.experiment(run_lp, traj, emulate, None, None)) for what, run_lp, traj in runs]
+    with compiled_on_two_cores(plan.lp):
+        experiments = [(what, ident.experiment(run_lp, traj, emulate, None, None)) for what, run_lp, traj in runs]
     checkpoint()
     writable_log_dir(lp)
     stop_on(signal.SIGTERM, signal.SIGHUP)

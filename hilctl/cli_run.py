@@ -14,6 +14,7 @@ from hilctl.cli_app import (
     StrategyName,
     app,
     checkpoint,
+    compiled_on_two_cores,
     console,
     err_console,
     interrupt_state,
@@ -82,16 +83,12 @@ def run(
     paced = address is not None and not no_pace
     experiments: list = []
     try:
-        for name in lp.profile.controllers:  # an emulated arm starts beside the first one's kernels only
-            experiments.append(Experiment(lp, name, emulate, interface, channel, paced,
-                                          early_emulator=not experiments))
+        with compiled_on_two_cores(lp):
+            for name in lp.profile.controllers:  # an emulated arm starts beside the first one's kernels only
+                experiments.append(Experiment(lp, name, emulate, interface, channel, paced,
+                                              early_emulator=not experiments))
         checkpoint()  # a Ctrl-C while the kernels loaded may have been swallowed: the run must not start
         writable_log_dir(lp)  # after every other check, so bad input leaves no folder; before the bus opens
-        from hilctl.jit import cache_is_cold
-
-        if cache_is_cold():
-            console.print("[dim]First run after installing: compiling the control kernels and the dynamics "
-                          "(≈ 30 s, once).[/dim]")
         stop_on(signal.SIGTERM, signal.SIGHUP)
         server = None if address is None else _serve_live(address, experiments, live_rate, live_wait)
     except BaseException:

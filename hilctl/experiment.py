@@ -159,7 +159,6 @@ class Experiment:
             self.bus_load = bus_load(lp, self.host)
             if emulate:
                 injected_faults(lp, n)  # checked now, with the rest of the profile
-        self.plant: seams.Plant | None = make_plant(lp, robot, self.dt) if kind.from_profile else None
         if kind.paced:
             clock = RealTimeClock(self.dt) if self.time is None else LockstepClock(self.dt, self.time)
         else:
@@ -188,6 +187,9 @@ class Experiment:
         try:
             compile_kernels(parts["observer"], trajectory, parts["controller"], parts["supervisor"], parts["shaper"],
                             robot.n)
+            # Built after the kernels: on a first run its own may be compiling meanwhile beside this process
+            # (builders.compile_plant_beside).
+            self.plant: seams.Plant | None = make_plant(lp, robot, self.dt) if kind.from_profile else None
         except BaseException:
             self.close()
             raise

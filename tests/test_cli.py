@@ -560,6 +560,26 @@ def test_a_bus_where_nothing_answers_refuses_torque():
         cli_run.preflight(_Exp(session), yes=True)
 
 
+def test_a_first_run_says_it_compiles_before_it_does_and_leaves_no_helper(tmp_path):
+    """An empty kernel cache: the note comes first (it once came after the compilation it announced), the
+    run completes with the simulated arm's kernels compiled beside it, and no compiling process outlives
+    the command; the next run finds everything cached and says nothing."""
+    env = {"NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    first = ok(hilctl("run", "-p", "sim", "--duration", "0.05", cwd=tmp_path, env=env, timeout=900))
+    assert first.out.index("First run after installing") < first.out.index("sim · e-e-nftsmc")
+    assert any((tmp_path / "cache").rglob("sim.rk4_periods-*.nbi"))
+    helpers = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            if b"hilctl.builders import compile_plant" in cmdline.read_bytes():
+                helpers.append(cmdline.parent.name)
+        except OSError:  # a process that ended meanwhile
+            pass
+    assert helpers == []
+    again = ok(hilctl("run", "-p", "sim", "--duration", "0.05", cwd=tmp_path, env=env, timeout=300))
+    assert "First run" not in again.out
+
+
 def test_the_first_run_note_looks_in_numbas_cache_dir_where_one_is_set(tmp_path, monkeypatch):
     """`hilctl run` says it is compiling the kernels when their cache is empty: NUMBA_CACHE_DIR's, when set
     (the VM's), not the package's own folder, which then stays empty."""
