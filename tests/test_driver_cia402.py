@@ -23,6 +23,7 @@ from hilctl_drivers.cia402 import (
     READY,
     SWITCH_ON_DISABLED,
     build_object_dictionary,
+    interpolation_period,
     pack_rpdo1,
     state_of,
     torque_to_permille,
@@ -71,6 +72,23 @@ def test_golden_rpdo1_and_sync():
     assert data[5] == bytes.fromhex("0F 00 01 00")  # 1 ‰
     sync = cycle.frames[-1]
     assert sync.arbitration_id == 0x080 and sync.dlc == 0 and bytes(sync.data) == b""
+
+
+@pytest.mark.parametrize("period_s, expected", [
+    (1e-3, (1, -3)), (1 / 400, (25, -4)), (1 / 500, (2, -3)), (1 / 250, (4, -3)), (0.5, (5, -1)), (0.01, (1, -2)),
+    (1 / 300, (33, -4)),  # 3.333… ms: none exact, the nearest (3.3 ms; 3 ms and 333×10⁻⁵ do not fit or are farther)
+    (1 / 1177, (85, -5)),  # 849.6 µs: 850 µs
+])
+def test_interpolation_period_0x60c2_is_the_nearest_u8_times_a_power_of_ten(period_s, expected):
+    value, index = interpolation_period(period_s)
+    assert (value, index) == expected and 1 <= value <= 255
+    assert value * 10.0 ** index == pytest.approx(period_s, rel=0.011)
+
+
+@pytest.mark.parametrize("period_s", [0.0, -1e-3, math.nan, math.inf, 1e-12, 1e6])
+def test_interpolation_period_outside_0x60c2_is_refused(period_s):
+    with pytest.raises(ValueError, match="interpolation period"):
+        interpolation_period(period_s)
 
 
 def test_direction_flips_the_command():
@@ -492,6 +510,36 @@ def test_bring_up_with_velocity_pdo(rigs):
         assert [u32(node, 0x1A01, s) for s in range(2)] == [1, 0x606C0020]
     for j, s in states.items():
         assert s.v == pytest.approx(rig.arm.v[j], abs=1e-3)
+
+
+def test_bring_up_sets_the_interpolation_period_to_the_cycle(rigs):
+    """0x60C2 = the control period (here 400 Hz: 25×10⁻⁴ s), written in pre-operational, read back."""
+    rig = rigs(params())
+    rig.driver.period_s = 1 / 400
+    rig.driver.bring_up(rig.transport)
+    for node in rig.device.nodes.values():
+        assert node.sdo[0x60C2][1].raw == 25 and node.sdo[0x60C2][2].raw == -4
+
+
+def test_a_drive_without_0x60c2_is_let_through_with_a_warning(rigs, caplog):
+    rig = rigs(params())
+    rig.driver.period_s = 1e-3
+    missing = rig.device.nodes[NODES[2]]
+    del missing.object_dictionary[0x60C2]
+    rig.driver.bring_up(rig.transport)
+    assert rig.states() == [OPERATION_ENABLED] * N
+    assert f"CiA 402 node {NODES[2]}: no interpolation time period 0x60C2" in caplog.text
+    assert [n.sdo[0x60C2][1].raw for nid, n in rig.device.nodes.items() if nid != NODES[2]] == [1] * (N - 1)
+
+
+def test_a_drive_that_refuses_the_interpolation_period_refuses_bring_up(rigs):
+    rig = rigs(params())
+    rig.driver.period_s = 1 / 400
+    rig.device.nodes[NODES[1]].object_dictionary[0x60C2][1].access_type = "ro"
+    with pytest.raises(DriverError, match=rf"node {NODES[1]} \(joint 2\): SDO writing interpolation time period "
+                                          r"0x60C2 = 25×10\^-4 s refused"):
+        rig.driver.bring_up(rig.transport)
+    assert OPERATION_ENABLED not in rig.states()
 
 
 def test_rated_torque_mismatch_is_refused(rigs):

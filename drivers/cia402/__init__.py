@@ -70,6 +70,7 @@ from hilctl_drivers.cia402.protocol import (
     SWITCHED_ON,
     UNKNOWN,
     emcy_text,
+    interpolation_period,
     pack_rpdo1,
     state_of,
     torque_to_permille,
@@ -81,7 +82,8 @@ from hilctl_drivers.cia402.protocol import (
 __all__ = [
     "EMULATED_RATED_TORQUE_MNM", "FAULT", "FAULT_REACTION_ACTIVE", "INJECTABLE_FAULTS", "KEYS", "NOT_READY",
     "OPERATION_ENABLED", "QUICK_STOP_ACTIVE", "READY", "SWITCHED_ON", "SWITCH_ON_DISABLED", "UNKNOWN",
-    "Cia402Config", "Cia402Device", "Cia402Driver", "build_object_dictionary", "emcy_text", "pack_rpdo1",
+    "Cia402Config", "Cia402Device", "Cia402Driver", "build_object_dictionary", "emcy_text",
+    "interpolation_period", "pack_rpdo1",
     "parse_params", "state_of", "torque_to_permille", "unpack_emcy", "unpack_tpdo1", "unpack_tpdo2",
 ]
 

@@ -23,18 +23,21 @@ from hilctl_drivers.cia402.protocol import (
     EMCY_BASE,
     ERROR_CODE,
     HEARTBEAT_BASE,
+    INTERPOLATION_PERIOD,
     MAX_TORQUE,
     MODE_CST,
     MODES_OF_OPERATION,
     MODES_OF_OPERATION_DISPLAY,
     NMT_PRE_OPERATIONAL,
     NMT_START,
+    OBJECT_MISSING,
     OPERATION_ENABLED,
     POSITION_ACTUAL,
     RATED_TORQUE,
     RPDO1_BASE,
     SDO_TX_BASE,
     STATUSWORD,
+    SUBINDEX_MISSING,
     SUPPORTED_DRIVE_MODES,
     SW_FAULT_BIT,
     TARGET_TORQUE,
@@ -43,6 +46,7 @@ from hilctl_drivers.cia402.protocol import (
     TPDO2_BASE,
     VELOCITY_ACTUAL,
     emcy_text,
+    interpolation_period,
     pack_rpdo1,
     state_of,
     sync_frame,
@@ -348,6 +352,7 @@ class Cia402Driver(PowerStateMachine, Driver):
         self._rated[j] = rated
 
         configure_pdos(self.config, j, node)
+        self._set_interpolation_period(j, node)
 
         # The op_mode setter swallows errors: write 0x6060 and read 0x6061 back ourselves.
         sdo(node, j, "writing modes of operation 0x6060 = 10",
@@ -362,6 +367,36 @@ class Cia402Driver(PowerStateMachine, Driver):
                 raise DriverError(f"node {nid} (joint {j + 1}): modes of operation display 0x6061 = {shown} "
                                   f"{c.step_timeout_s:g} s after writing 0x6060 = 10 (CST)")
             time.sleep(0.005)
+
+    def _set_interpolation_period(self, j: int, node: canopen.RemoteNode) -> None:
+        """0x60C2 = the cycle period, the time the drive is to expect between SYNCs (CiA 402); read back.
+        The object is optional: a drive without it is let through with a warning. One that refuses the
+        value or keeps another is refused."""
+        if self.period_s is None:  # no cycle to match (a probe)
+            return
+        nid, (value, index) = node.id, interpolation_period(self.period_s)
+        wanted = f"{value}×10^{index} s"
+        if abs(value * 10.0 ** index - self.period_s) > 1e-6 * self.period_s:
+            log.warning("CiA 402 node %d: the cycle period %g ms is not a U8×10^n s; 0x60C2 set to %s",
+                        nid, self.period_s * 1e3, wanted)
+        try:
+            download(node, INTERPOLATION_PERIOD, 1, "<B", value)
+            download(node, INTERPOLATION_PERIOD, 2, "<b", index)
+        except SdoAbortedError as exc:
+            if exc.code in (OBJECT_MISSING, SUBINDEX_MISSING):
+                log.warning("CiA 402 node %d: no interpolation time period 0x60C2 (%s); the drive keeps its "
+                            "own idea of the SYNC period", nid, exc)
+                return
+            raise DriverError(f"node {nid} (joint {j + 1}): SDO writing interpolation time period 0x60C2 = "
+                              f"{wanted} refused: {exc}") from None
+        except (SdoCommunicationError, can.CanError) as exc:
+            raise DriverError(f"node {nid} (joint {j + 1}): no SDO answer writing interpolation time period "
+                              f"0x60C2 ({exc})") from None
+        got = (sdo(node, j, "reading 0x60C2 sub 1", partial(upload, node, INTERPOLATION_PERIOD, 1, "<B")),
+               sdo(node, j, "reading 0x60C2 sub 2", partial(upload, node, INTERPOLATION_PERIOD, 2, "<b")))
+        if got != (value, index):
+            raise DriverError(f"node {nid} (joint {j + 1}): interpolation time period 0x60C2 reads "
+                              f"{got[0]}×10^{got[1]} s after writing {wanted} (the cycle period)")
 
     # -- shut-down
     def shut_down(self, transport: Transport) -> None:

@@ -33,6 +33,8 @@ MODES_OF_OPERATION, MODES_OF_OPERATION_DISPLAY = 0x6060, 0x6061
 POSITION_ACTUAL, VELOCITY_ACTUAL = 0x6064, 0x606C
 TARGET_TORQUE, MAX_TORQUE, TORQUE_DEMAND, RATED_TORQUE, TORQUE_ACTUAL = 0x6071, 0x6072, 0x6074, 0x6076, 0x6077
 INTERPOLATION_PERIOD, SUPPORTED_DRIVE_MODES = 0x60C2, 0x6502
+# SDO abort codes (CiA 301) of an object or a sub-index the drive does not have.
+OBJECT_MISSING, SUBINDEX_MISSING = 0x06020000, 0x06090011
 MODE_CST, CST_SUPPORTED_BIT = OperationMode.CYCLIC_SYNCHRONOUS_TORQUE, 1 << 9
 
 # Controlword commands (§2.3).
@@ -107,6 +109,26 @@ def torque_to_permille(tau_drive_nm: float, rated_torque_mnm: int, max_permille:
     limit = min(max_permille, I16_MAX)
     permille = min(max(permille, -limit), limit)
     return min(max(round(permille), I16_MIN), I16_MAX)
+
+
+def interpolation_period(period_s: float) -> tuple[int, int]:
+    """0x60C2 for a cycle period: (value U8, index I8) with value·10^index s nearest period_s. Of equally
+    near ones the largest index: 1 ms is (1, −3), not (10, −4); 2.5 ms is (25, −4). A period that no
+    U8·10^index holds exactly (1/300 s) gets the nearest: (33, −4), 1 % short."""
+    if not math.isfinite(period_s) or period_s <= 0:
+        raise ValueError(f"interpolation period {period_s!r} s: must be a positive number")
+    best: tuple[float, int, int] | None = None
+    for index in range(2, -10, -1):  # 100 s down to 1 ns
+        value = round(period_s / 10.0 ** index)
+        if 1 <= value <= 255:
+            error = abs(value * 10.0 ** index - period_s) / period_s
+            if error < 1e-9:
+                error = 0.0  # exact but for the float's last digits
+            if best is None or error < best[0]:
+                best = (error, value, index)
+    if best is None:
+        raise ValueError(f"interpolation period {period_s!r} s: outside what 0x60C2 holds (1 ns to 25.5 ks)")
+    return best[1], best[2]
 
 
 def pack_rpdo1(controlword: int, target_torque_permille: int) -> bytes:
