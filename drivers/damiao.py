@@ -36,7 +36,8 @@ MODE_MIT = 1
 MODES = {1: "MIT", 2: "POS_VEL", 3: "VEL", 4: "POS_FORCE"}
 # can_br codes (bit/s): 0-4 a classic CAN bus at that rate; 5-11 a CAN FD bus, the code naming its data
 # phase's rate (the arbitration phase at the nominal rate). A code set over the bus takes effect once the
-# motor is stored and powered again.
+# motor is stored and powered again. Codes 0-9 are those OpenArm's bit-rate tool writes (its list of rates,
+# indexed); 10 and 11 extend the FD range to 10 Mbit/s and are not confirmed by a second source.
 BITRATES = {0: 125_000, 1: 200_000, 2: 250_000, 3: 500_000, 4: 1_000_000, 5: 2_000_000, 6: 2_500_000,
             7: 3_200_000, 8: 4_000_000, 9: 5_000_000, 10: 8_000_000, 11: 10_000_000}
 FD_CODES = frozenset(range(5, 12))
