@@ -17,7 +17,6 @@ kept in memory (MemoryLog) when there are no logs.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import multiprocessing
 import os
@@ -36,6 +35,7 @@ from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
 from hilctl.errors import HilctlError
 from hilctl.log_format import EVENT_KINDS, TIMING_TOPIC
 from hilctl.log_reader import LogData
+from hilctl.loop import signals_held
 from hilctl.profile import (
     LoadedProfile,
     Profile,
@@ -228,7 +228,7 @@ def run_sweep(sweep: Sweep, folder: Folder, no_logs: bool = False, backend: str 
             row = result.row(point, len(sweep.joints), sweep.draws)
             # Written and counted as one step: a Ctrl-C between the row and `rows` would have the row
             # recorded again by the interrupted sweep's last look at its finished points.
-            with _interrupts_held():
+            with signals_held():
                 table_csv.writerow(row)
                 table.flush()
                 timing_csv.writerow([result.id, f"{result.wall_s:.3f}", f"{result.cpu_s:.3f}",
@@ -256,27 +256,6 @@ def run_sweep(sweep: Sweep, folder: Folder, no_logs: bool = False, backend: str 
     if len(rows) == len(sweep.points):
         write_table(folder.path / TABLE, folder.header, sorted(rows.values(), key=lambda r: by_id[r[0]].index))
     return outcome
-
-
-@contextlib.contextmanager
-def _interrupts_held():
-    """SIGINT and SIGTERM wait until the block is over, then act as they would have (on the main thread;
-    elsewhere they never arrive)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    held: list[int] = []
-    previous = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, signal.SIG_DFL if handler is None else handler)  # None: not set from Python
-        for s in held:
-            if callable(previous[s]):
-                previous[s](s, None)
-            elif previous[s] == signal.SIG_DFL:
-                signal.raise_signal(s)
 
 
 def _run_local(tasks: list[Task], workers: int, record: Callable[[PointResult], None]) -> None:
