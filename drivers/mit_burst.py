@@ -45,7 +45,8 @@ def torque_commands(tau, t_max, heads, out):
     motors' torque_command_head bytes (7 of them)."""
     for j in range(tau.shape[0]):
         ti = _to_uint(tau[j], -t_max[j], t_max[j], 12)
-        out[j, :6] = heads[j, :6]
+        for b in range(6):  # loops, not slice assignments: see hilctl.observers._copy_into
+            out[j, b] = heads[j, b]
         out[j, 6], out[j, 7] = heads[j, 6] | ti >> 8, ti & 0xFF
 
 
@@ -58,7 +59,8 @@ def answer_burst(commands, joints, q, v, tau, enabled, p_max, v_max, t_max, kp_m
     each command's reply into `replies` (k, 8) and every joint's torque after the burst into `torques`
     (n: an enabled motor's from its command, the others' as they were). False if a state is NaN: those
     frames are the frame-by-frame path's to refuse."""
-    torques[:] = tau
+    for j in range(tau.shape[0]):
+        torques[j] = tau[j]
     for i in range(joints.shape[0]):
         j = joints[i]
         d, c = direction[j], commands[i]
@@ -68,7 +70,9 @@ def answer_burst(commands, joints, q, v, tau, enabled, p_max, v_max, t_max, kp_m
         ti = _to_uint(d * tau[j], -t_max[j], t_max[j], 12)
         if pi < 0 or vi < 0 or ti < 0:
             return False
-        replies[i] = enabled_reply[j] if enabled[j] else disabled_reply[j]
+        reply = enabled_reply if enabled[j] else disabled_reply
+        for b in range(8):
+            replies[i, b] = reply[j, b]
         replies[i, 1], replies[i, 2], replies[i, 3] = pi >> 8, pi & 0xFF, vi >> 4
         replies[i, 4], replies[i, 5] = (vi & 0xF) << 4 | ti >> 8, ti & 0xFF
         if enabled[j]:

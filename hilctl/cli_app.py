@@ -125,7 +125,7 @@ def compiled_on_two_cores(lp):
         yield
         return
     console.print("[dim]First run after installing: compiling the control kernels and the dynamics "
-                  "(≈ 20 s, once).[/dim]")
+                  "(≈ 15 s, once).[/dim]")
     helper = None
     if lp.profile.plant.kind == "sim":
         from hilctl.builders import compile_plant_beside

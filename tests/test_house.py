@@ -1,4 +1,5 @@
-"""The shape of the code itself, as a maintainer relies on it: no import cycles, no module past 600 lines."""
+"""The shape of the code itself, as a maintainer relies on it: no import cycles, no module past 600 lines, no
+kernel that makes the first run compile more than it needs."""
 
 from __future__ import annotations
 
@@ -102,3 +103,27 @@ def test_no_import_cycle_lazy_imports_included():
                                         for p in root.rglob("*.py")))
 def test_no_module_is_over_600_lines(path):
     assert len((REPO / path).read_text().splitlines()) <= 600
+
+
+def _slice_assignments(path: Path) -> list[str]:
+    """`a[i:j] = b` (b not a constant) inside a compiled kernel (a function decorated `@kernel`)."""
+    found = []
+    for fn in ast.walk(ast.parse(path.read_text())):
+        if not (isinstance(fn, ast.FunctionDef) and any(isinstance(d, ast.Name) and d.id == "kernel"
+                                                        for d in fn.decorator_list)):
+            continue
+        for node in ast.walk(fn):
+            if isinstance(node, ast.Assign) and not isinstance(node.value, ast.Constant):
+                targets = [t for target in node.targets
+                           for t in (target.elts if isinstance(target, ast.Tuple) else [target])]
+                if any(isinstance(t, ast.Subscript) and any(isinstance(s, ast.Slice) for s in ast.walk(t.slice))
+                       for t in targets):
+                    found.append(f"{path.relative_to(REPO)}:{node.lineno} in {fn.name}")
+    return found
+
+
+def test_no_kernel_assigns_an_array_to_a_slice():
+    """Numba compiles, with each slice assignment from an array, the formatting of its shape-mismatch
+    error: ≈ 4 s of a first run's compilation once, for a copy a loop does as fast."""
+    found = [where for path in _modules().values() for where in _slice_assignments(path)]
+    assert found == []

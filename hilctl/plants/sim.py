@@ -185,7 +185,8 @@ def rk4_stage(stage, previous, t, work, terms, constants):
     """
     h, coulomb_velocity, decay, scale = constants
     if stage > 0:
-        work[2 + stage, :] = previous
+        for j in range(work.shape[1]):
+            work[2 + stage, j] = previous[j]
     c = 0.0 if stage == 0 else (0.5 * h if stage < 3 else h)
     ts = t + c
     for j in range(work.shape[1]):
@@ -207,7 +208,8 @@ def rk4_stage(stage, previous, t, work, terms, constants):
 def rk4_finish(last, work, constants):
     """x += h/6·(k1 + 2k2 + 2k3 + k4) for q (velocities) and q̇ (accelerations)."""
     h = constants[0]
-    work[6, :] = last
+    for j in range(work.shape[1]):
+        work[6, j] = last[j]
     for j in range(work.shape[1]):
         v = work[1, j]
         v2 = v + 0.5 * h * work[3, j]
