@@ -4,9 +4,6 @@ observer, the controller and the reference. Both a run (hilctl.experiment) and a
 
 from __future__ import annotations
 
-import pickle
-import subprocess
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -119,30 +116,6 @@ def _nftsmc(name: str, lp: LoadedProfile, robot: Robot, reaching) -> ctl.Control
 def computed_torque_pd(name: str, lp: LoadedProfile, robot: Robot) -> ctl.Controller:
     return ctl.ComputedTorquePD(robot.nominal, per_joint(lp, "controller.ctc.kp", robot.n),
                                 per_joint(lp, "controller.ctc.kd", robot.n), friction=robot.friction)
-
-
-def compile_plant_beside(lp: LoadedProfile) -> subprocess.Popen:
-    """The first run after an install compiles its kernels: the simulated arm's in a second process
-    (started now), while this one compiles the observer's and the law's. An Experiment builds its plant
-    last, so it finds them in the cache; were the helper slower, this process compiles them itself, and
-    nothing waits for it. The caller ends it once its experiments are built.
-
-    Its own session, output discarded: a Ctrl-C meant for the run neither reaches it nor prints from it."""
-    helper = subprocess.Popen(
-        [sys.executable, "-c", "import pickle, sys; from hilctl.builders import compile_plant; "
-                               "compile_plant(pickle.load(sys.stdin.buffer))"],
-        stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    try:
-        helper.stdin.write(pickle.dumps(lp))
-        helper.stdin.close()
-    except OSError:  # it died at once: this process compiles everything itself
-        pass
-    return helper
-
-
-def compile_plant(lp: LoadedProfile) -> None:
-    """Compile (or load) the simulated arm's kernels: building it runs each once."""
-    make_plant(lp, load_robot(lp), 1.0 / lp.profile.rate_hz)
 
 
 def make_plant(lp: LoadedProfile, robot: Robot, dt: float) -> SimPlant:

@@ -116,9 +116,9 @@ def interruptible(command):
 
 @contextmanager
 def compiled_on_two_cores(lp):
-    """Around a command's first Experiment: on the first run after an install it says it compiles, and a
-    simulated arm's kernels compile in a second process meanwhile (hilctl.builders.compile_plant_beside),
-    which ends with the block."""
+    """Around a command's first Experiment: on the first run after an install it says it compiles, and in
+    simulation all kernels but the observer's compile in a second process meanwhile
+    (hilctl.experiment.compile_beside), which ends with the block."""
     from hilctl.jit import cache_is_cold
 
     if not cache_is_cold():
@@ -128,9 +128,9 @@ def compiled_on_two_cores(lp):
                   "(≈ 15 s, once).[/dim]")
     helper = None
     if lp.profile.plant.kind == "sim":
-        from hilctl.builders import compile_plant_beside
+        from hilctl.experiment import compile_beside
 
-        helper = compile_plant_beside(lp)
+        helper = compile_beside(lp)
     try:
         yield
     finally:

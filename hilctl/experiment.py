@@ -5,7 +5,9 @@ from __future__ import annotations
 import gc
 import json
 import os
+import pickle
 import platform
+import subprocess
 import sys
 import tempfile
 import time
@@ -112,6 +114,35 @@ def run_metadata(lp: LoadedProfile, controller: str, observer: str, robot: Robot
     }
 
 
+def compile_beside(lp: LoadedProfile) -> subprocess.Popen:
+    """The first run after an install compiles its kernels: all but the observer's in a second process
+    (started now: `compile_without_observer`), while this one starts with the observer's, the longest
+    (an EKF-ESO's ≈ 9 s). An Experiment compiles its observer's kernels first and builds its plant last,
+    so it finds the others in the cache; were the helper slower, this process compiles them itself, and
+    nothing waits for it. The caller ends it once its experiments are built.
+
+    Its own session, output discarded: a Ctrl-C meant for the run neither reaches it nor prints from it."""
+    helper = subprocess.Popen(
+        [sys.executable, "-c", "import pickle, sys; from hilctl.experiment import compile_without_observer; "
+                               "compile_without_observer(pickle.load(sys.stdin.buffer))"],
+        stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        helper.stdin.write(pickle.dumps(lp))
+        helper.stdin.close()
+    except OSError:  # it died at once: this process compiles everything itself
+        pass
+    return helper
+
+
+def compile_without_observer(lp: LoadedProfile) -> None:
+    """Compile (or load) the kernels of the profile's first strategy, its observer's aside: building the
+    Experiment runs each once."""
+    profile = lp.profile.model_copy(deep=True)
+    profile.observer.kind = "none"
+    Experiment(LoadedProfile(profile=profile, source=lp.source, overridden=lp.overridden),
+               profile.controllers[0]).close()
+
+
 class Experiment:
     """One run of one strategy, built and checked from the profile before anything starts.
 
@@ -188,7 +219,7 @@ class Experiment:
             compile_kernels(parts["observer"], trajectory, parts["controller"], parts["supervisor"], parts["shaper"],
                             robot.n)
             # Built after the kernels: on a first run its own may be compiling meanwhile beside this process
-            # (builders.compile_plant_beside).
+            # (compile_beside).
             self.plant: seams.Plant | None = make_plant(lp, robot, self.dt) if kind.from_profile else None
         except BaseException:
             self.close()

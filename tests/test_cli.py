@@ -571,7 +571,7 @@ def test_a_first_run_says_it_compiles_before_it_does_and_leaves_no_helper(tmp_pa
     helpers = []
     for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
         try:
-            if b"hilctl.builders import compile_plant" in cmdline.read_bytes():
+            if b"hilctl.experiment import compile_without_observer" in cmdline.read_bytes():
                 helpers.append(cmdline.parent.name)
         except OSError:  # a process that ended meanwhile
             pass
