@@ -91,6 +91,13 @@ def test_interpolation_period_outside_0x60c2_is_refused(period_s):
         interpolation_period(period_s)
 
 
+def test_interpolation_period_for_a_fixed_index():
+    assert interpolation_period(1e-3, -3) == (1, -3) and interpolation_period(1 / 400, -3) == (3, -3)
+    assert interpolation_period(1 / 400, -5) == (250, -5)
+    with pytest.raises(ValueError, match=r"1 to 255 × 10\^-6 s"):
+        interpolation_period(1 / 400, -6)  # 2500 µs
+
+
 def test_direction_flips_the_command():
     drv = cia402.DRIVER(params(direction=[-1, 1, 1, 1, 1, 1]), N)
     assert bytes(drv.cycle(np.array([0.3, 0, 0, 0, 0, 0])).frames[0].data) == bytes.fromhex("0F 00 06 FF")
@@ -536,8 +543,34 @@ def test_a_drive_that_refuses_the_interpolation_period_refuses_bring_up(rigs):
     rig = rigs(params())
     rig.driver.period_s = 1 / 400
     rig.device.nodes[NODES[1]].object_dictionary[0x60C2][1].access_type = "ro"
-    with pytest.raises(DriverError, match=rf"node {NODES[1]} \(joint 2\): SDO writing interpolation time period "
-                                          r"0x60C2 = 25×10\^-4 s refused"):
+    with pytest.raises(DriverError, match=rf"node {NODES[1]} \(joint 2\): interpolation time period 0x60C2: "
+                                          r"writing 25×10\^-4 s refused: Code 0x06010002"):
+        rig.driver.bring_up(rig.transport)
+    assert OPERATION_ENABLED not in rig.states()
+
+
+def fixed_index(rig: Rig, node_id: int) -> None:
+    """The drive's 0x60C2 index (sub 2) read-only at its default, −3 (milliseconds), as on many drives."""
+    rig.device.nodes[node_id].object_dictionary[0x60C2][2].access_type = "ro"
+
+
+def test_a_drive_with_a_fixed_index_gets_the_value_for_it(rigs):
+    rig = rigs(params())
+    rig.driver.period_s = 1 / 500  # 2 ms: 2 × 10⁻³ (the free choice as well)
+    fixed_index(rig, NODES[0])
+    rig.driver.bring_up(rig.transport)
+    assert [(n.sdo[0x60C2][1].raw, n.sdo[0x60C2][2].raw) for n in rig.device.nodes.values()] == [(2, -3)] * N
+
+
+@pytest.mark.parametrize("rate_hz, hint", [(400, "2.5 ms"), (300, "3.33333 ms")])
+def test_a_drive_with_a_fixed_index_that_cannot_hold_the_period_refuses_bring_up(rigs, rate_hz, hint):
+    """400 Hz on a drive fixed at 10⁻³ s: 2 or 3 ms, 20 % off; refused, with what to change."""
+    rig = rigs(params())
+    rig.driver.period_s = 1 / rate_hz
+    fixed_index(rig, NODES[3])
+    with pytest.raises(DriverError, match=rf"node {NODES[3]} \(joint 4\): interpolation time period 0x60C2: the "
+                                          rf"drive keeps its index \(sub 2\) at -3 .*the {hint} cycle is no U8 × "
+                                          r"10\^-3 s: choose a rate_hz"):
         rig.driver.bring_up(rig.transport)
     assert OPERATION_ENABLED not in rig.states()
 

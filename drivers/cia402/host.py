@@ -24,6 +24,7 @@ from hilctl_drivers.cia402.protocol import (
     ERROR_CODE,
     HEARTBEAT_BASE,
     INTERPOLATION_PERIOD,
+    INTERPOLATION_TOLERANCE,
     MAX_TORQUE,
     MODE_CST,
     MODES_OF_OPERATION,
@@ -46,6 +47,7 @@ from hilctl_drivers.cia402.protocol import (
     TPDO2_BASE,
     VELOCITY_ACTUAL,
     emcy_text,
+    interpolation_error,
     interpolation_period,
     pack_rpdo1,
     state_of,
@@ -370,33 +372,46 @@ class Cia402Driver(PowerStateMachine, Driver):
 
     def _set_interpolation_period(self, j: int, node: canopen.RemoteNode) -> None:
         """0x60C2 = the cycle period, the time the drive is to expect between SYNCs (CiA 402); read back.
-        The object is optional: a drive without it is let through with a warning. One that refuses the
-        value or keeps another is refused."""
+        The object is optional: a drive without it is let through with a warning. A drive whose index
+        (sub 2) is fixed gets the value for it, if one comes within INTERPOLATION_TOLERANCE of the period;
+        one that refuses the value, keeps another, or cannot come that near is refused."""
         if self.period_s is None:  # no cycle to match (a probe)
             return
-        nid, (value, index) = node.id, interpolation_period(self.period_s)
-        wanted = f"{value}×10^{index} s"
-        if abs(value * 10.0 ** index - self.period_s) > 1e-6 * self.period_s:
-            log.warning("CiA 402 node %d: the cycle period %g ms is not a U8×10^n s; 0x60C2 set to %s",
-                        nid, self.period_s * 1e3, wanted)
+        nid, period = node.id, self.period_s
+        value, index = interpolation_period(period)
+
+        def refused(why: str) -> DriverError:
+            return DriverError(f"node {nid} (joint {j + 1}): interpolation time period 0x60C2: {why}")
+
         try:
+            try:
+                download(node, INTERPOLATION_PERIOD, 2, "<b", index)
+            except SdoAbortedError as exc:
+                if exc.code in (OBJECT_MISSING, SUBINDEX_MISSING):
+                    log.warning("CiA 402 node %d: no interpolation time period 0x60C2 (%s); the drive keeps its "
+                                "own idea of the SYNC period", nid, exc)
+                    return
+                fixed = upload(node, INTERPOLATION_PERIOD, 2, "<b")
+                try:
+                    value, index = interpolation_period(period, fixed)
+                except ValueError:
+                    value = None
+                if value is None or interpolation_error(period, value, index) > INTERPOLATION_TOLERANCE:
+                    raise refused(f"the drive keeps its index (sub 2) at {fixed} (writing {index}: {exc}), and "
+                                  f"the {period * 1e3:g} ms cycle is no U8 × 10^{fixed} s: choose a rate_hz whose "
+                                  "period is one") from None
             download(node, INTERPOLATION_PERIOD, 1, "<B", value)
-            download(node, INTERPOLATION_PERIOD, 2, "<b", index)
         except SdoAbortedError as exc:
-            if exc.code in (OBJECT_MISSING, SUBINDEX_MISSING):
-                log.warning("CiA 402 node %d: no interpolation time period 0x60C2 (%s); the drive keeps its "
-                            "own idea of the SYNC period", nid, exc)
-                return
-            raise DriverError(f"node {nid} (joint {j + 1}): SDO writing interpolation time period 0x60C2 = "
-                              f"{wanted} refused: {exc}") from None
+            raise refused(f"writing {value}×10^{index} s refused: {exc}") from None
         except (SdoCommunicationError, can.CanError) as exc:
-            raise DriverError(f"node {nid} (joint {j + 1}): no SDO answer writing interpolation time period "
-                              f"0x60C2 ({exc})") from None
+            raise refused(f"no SDO answer ({exc})") from None
         got = (sdo(node, j, "reading 0x60C2 sub 1", partial(upload, node, INTERPOLATION_PERIOD, 1, "<B")),
                sdo(node, j, "reading 0x60C2 sub 2", partial(upload, node, INTERPOLATION_PERIOD, 2, "<b")))
         if got != (value, index):
-            raise DriverError(f"node {nid} (joint {j + 1}): interpolation time period 0x60C2 reads "
-                              f"{got[0]}×10^{got[1]} s after writing {wanted} (the cycle period)")
+            raise refused(f"reads {got[0]}×10^{got[1]} s after writing {value}×10^{index} s (the cycle period)")
+        if interpolation_error(period, value, index):
+            log.warning("CiA 402 node %d: the %g ms cycle is no U8×10^n s the drive takes; 0x60C2 set to %d×10^%d s",
+                        nid, period * 1e3, value, index)
 
     # -- shut-down
     def shut_down(self, transport: Transport) -> None:

@@ -33,6 +33,9 @@ MODES_OF_OPERATION, MODES_OF_OPERATION_DISPLAY = 0x6060, 0x6061
 POSITION_ACTUAL, VELOCITY_ACTUAL = 0x6064, 0x606C
 TARGET_TORQUE, MAX_TORQUE, TORQUE_DEMAND, RATED_TORQUE, TORQUE_ACTUAL = 0x6071, 0x6072, 0x6074, 0x6076, 0x6077
 INTERPOLATION_PERIOD, SUPPORTED_DRIVE_MODES = 0x60C2, 0x6502
+# How far 0x60C2 may be from the cycle period: what any period gets where the index is free (a value of
+# at least 26 rounds by at most 0.5/25.5); a drive with a fixed index that cannot come as near is refused.
+INTERPOLATION_TOLERANCE = 0.02
 # SDO abort codes (CiA 301) of an object or a sub-index the drive does not have.
 OBJECT_MISSING, SUBINDEX_MISSING = 0x06020000, 0x06090011
 MODE_CST, CST_SUPPORTED_BIT = OperationMode.CYCLIC_SYNCHRONOUS_TORQUE, 1 << 9
@@ -111,24 +114,30 @@ def torque_to_permille(tau_drive_nm: float, rated_torque_mnm: int, max_permille:
     return min(max(round(permille), I16_MIN), I16_MAX)
 
 
-def interpolation_period(period_s: float) -> tuple[int, int]:
+def interpolation_period(period_s: float, index: int | None = None) -> tuple[int, int]:
     """0x60C2 for a cycle period: (value U8, index I8) with value·10^index s nearest period_s. Of equally
     near ones the largest index: 1 ms is (1, −3), not (10, −4); 2.5 ms is (25, −4). A period that no
-    U8·10^index holds exactly (1/300 s) gets the nearest: (33, −4), 1 % short."""
+    U8·10^index holds exactly (1/300 s) gets the nearest: (33, −4), 1 % short. `index`: a drive's fixed
+    index (often −3, milliseconds), for which only the value is chosen."""
     if not math.isfinite(period_s) or period_s <= 0:
         raise ValueError(f"interpolation period {period_s!r} s: must be a positive number")
     best: tuple[float, int, int] | None = None
-    for index in range(2, -10, -1):  # 100 s down to 1 ns
-        value = round(period_s / 10.0 ** index)
+    for i in range(2, -10, -1) if index is None else (index,):  # 100 s down to 1 ns
+        value = math.floor(period_s / 10.0 ** i + 0.5)
         if 1 <= value <= 255:
-            error = abs(value * 10.0 ** index - period_s) / period_s
-            if error < 1e-9:
-                error = 0.0  # exact but for the float's last digits
+            error = interpolation_error(period_s, value, i)
             if best is None or error < best[0]:
-                best = (error, value, index)
+                best = (error, value, i)
     if best is None:
-        raise ValueError(f"interpolation period {period_s!r} s: outside what 0x60C2 holds (1 ns to 25.5 ks)")
+        held = "1 ns to 25.5 ks" if index is None else f"1 to 255 × 10^{index} s"
+        raise ValueError(f"interpolation period {period_s!r} s: outside what 0x60C2 holds ({held})")
     return best[1], best[2]
+
+
+def interpolation_error(period_s: float, value: int, index: int) -> float:
+    """How far value·10^index s is from period_s, relative (0 where only the float's last digits differ)."""
+    error = abs(value * 10.0 ** index - period_s) / period_s
+    return 0.0 if error < 1e-9 else error
 
 
 def pack_rpdo1(controlword: int, target_torque_permille: int) -> bytes:
