@@ -547,6 +547,29 @@ def test_a_drive_that_refuses_the_interpolation_period_refuses_bring_up(rigs):
                                           r"writing 25×10\^-4 s refused: Code 0x06010002"):
         rig.driver.bring_up(rig.transport)
     assert OPERATION_ENABLED not in rig.states()
+    refusing = rig.device.nodes[NODES[1]].sdo[0x60C2]
+    assert (refusing[1].raw, refusing[2].raw) == (1, -3)  # its index put back: not left at 1×10⁻⁴ s
+
+
+def test_a_drive_that_refuses_the_index_for_another_reason_is_reported_as_it_said(rigs):
+    """Not read-only (0x06010002) but, say, not now (0x08000022): no guess at a fixed index."""
+    from canopen.sdo import SdoAbortedError
+
+    rig = rigs(params())
+    rig.driver.period_s = 1 / 400
+    node = rig.device.nodes[NODES[2]]
+    original = node.set_data
+
+    def set_data(index, subindex, data, check_writable=False):
+        if (index, subindex) == (0x60C2, 2):
+            raise SdoAbortedError(0x08000022)
+        return original(index, subindex, data, check_writable)
+
+    node.set_data = set_data
+    with pytest.raises(DriverError, match=rf"node {NODES[2]} \(joint 3\): interpolation time period 0x60C2: "
+                                          r"writing its index \(sub 2\) = -4 refused: Code 0x08000022"):
+        rig.driver.bring_up(rig.transport)
+    assert OPERATION_ENABLED not in rig.states()
 
 
 def fixed_index(rig: Rig, node_id: int) -> None:

@@ -35,6 +35,7 @@ from hilctl_drivers.cia402.protocol import (
     OPERATION_ENABLED,
     POSITION_ACTUAL,
     RATED_TORQUE,
+    READ_ONLY,
     RPDO1_BASE,
     SDO_TX_BASE,
     STATUSWORD,
@@ -371,10 +372,11 @@ class Cia402Driver(PowerStateMachine, Driver):
             time.sleep(0.005)
 
     def _set_interpolation_period(self, j: int, node: canopen.RemoteNode) -> None:
-        """0x60C2 = the cycle period, the time the drive is to expect between SYNCs (CiA 402); read back.
-        The object is optional: a drive without it is let through with a warning. A drive whose index
-        (sub 2) is fixed gets the value for it, if one comes within INTERPOLATION_TOLERANCE of the period;
-        one that refuses the value, keeps another, or cannot come that near is refused."""
+        """0x60C2 = the cycle period, the time the drive is to expect between SYNCs (CiA 402): its index
+        (sub 2) where it differs, then its value (sub 1), read back. The object is optional: a drive
+        without it is let through with a warning. A drive whose index is read-only gets the value for
+        its own, if that comes within INTERPOLATION_TOLERANCE of the period; one that refuses otherwise,
+        keeps another value, or cannot come that near is refused (and given its index back)."""
         if self.period_s is None:  # no cycle to match (a probe)
             return
         nid, period = node.id, self.period_s
@@ -385,24 +387,36 @@ class Cia402Driver(PowerStateMachine, Driver):
 
         try:
             try:
-                download(node, INTERPOLATION_PERIOD, 2, "<b", index)
+                found = upload(node, INTERPOLATION_PERIOD, 2, "<b")
             except SdoAbortedError as exc:
-                if exc.code in (OBJECT_MISSING, SUBINDEX_MISSING):
-                    log.warning("CiA 402 node %d: no interpolation time period 0x60C2 (%s); the drive keeps its "
-                                "own idea of the SYNC period", nid, exc)
-                    return
-                fixed = upload(node, INTERPOLATION_PERIOD, 2, "<b")
+                if exc.code not in (OBJECT_MISSING, SUBINDEX_MISSING):
+                    raise refused(f"reading its index (sub 2) refused: {exc}") from None
+                log.warning("CiA 402 node %d: no interpolation time period 0x60C2 with an index (sub 2) (%s); the "
+                            "drive keeps its own idea of the SYNC period", nid, exc)
+                return
+            if found != index:
                 try:
-                    value, index = interpolation_period(period, fixed)
-                except ValueError:
-                    value = None
-                if value is None or interpolation_error(period, value, index) > INTERPOLATION_TOLERANCE:
-                    raise refused(f"the drive keeps its index (sub 2) at {fixed} (writing {index}: {exc}), and "
-                                  f"the {period * 1e3:g} ms cycle is no U8 × 10^{fixed} s: choose a rate_hz whose "
-                                  "period is one") from None
-            download(node, INTERPOLATION_PERIOD, 1, "<B", value)
-        except SdoAbortedError as exc:
-            raise refused(f"writing {value}×10^{index} s refused: {exc}") from None
+                    download(node, INTERPOLATION_PERIOD, 2, "<b", index)
+                except SdoAbortedError as exc:
+                    if exc.code != READ_ONLY:
+                        raise refused(f"writing its index (sub 2) = {index} refused: {exc}") from None
+                    value, index = interpolation_period(period, found)
+                    if interpolation_error(period, value, index) > INTERPOLATION_TOLERANCE:
+                        raise refused(f"the drive keeps its index (sub 2) at {found} (read-only), and the "
+                                      f"{period * 1e3:g} ms cycle is no U8 × 10^{found} s: choose a rate_hz whose "
+                                      "period is one") from None
+            try:
+                download(node, INTERPOLATION_PERIOD, 1, "<B", value)
+            except SdoAbortedError as exc:
+                if index != found:
+                    try:
+                        download(node, INTERPOLATION_PERIOD, 2, "<b", found)
+                    except Exception:  # noqa: BLE001 - the refusal is the error to report
+                        log.exception("CiA 402 node %d: putting 0x60C2's index back to %d failed", nid, found)
+                raise refused(f"writing {value}×10^{index} s refused: {exc}") from None
+        except ValueError:  # an index the drive holds that no U8 value fits
+            raise refused(f"the drive keeps its index (sub 2) at {found} (read-only), out of reach of the "
+                          f"{period * 1e3:g} ms cycle") from None
         except (SdoCommunicationError, can.CanError) as exc:
             raise refused(f"no SDO answer ({exc})") from None
         got = (sdo(node, j, "reading 0x60C2 sub 1", partial(upload, node, INTERPOLATION_PERIOD, 1, "<B")),

@@ -36,8 +36,8 @@ INTERPOLATION_PERIOD, SUPPORTED_DRIVE_MODES = 0x60C2, 0x6502
 # How far 0x60C2 may be from the cycle period: what any period gets where the index is free (a value of
 # at least 26 rounds by at most 0.5/25.5); a drive with a fixed index that cannot come as near is refused.
 INTERPOLATION_TOLERANCE = 0.02
-# SDO abort codes (CiA 301) of an object or a sub-index the drive does not have.
-OBJECT_MISSING, SUBINDEX_MISSING = 0x06020000, 0x06090011
+# SDO abort codes (CiA 301): an object or a sub-index the drive does not have; a write to a read-only one.
+OBJECT_MISSING, SUBINDEX_MISSING, READ_ONLY = 0x06020000, 0x06090011, 0x06010002
 MODE_CST, CST_SUPPORTED_BIT = OperationMode.CYCLIC_SYNCHRONOUS_TORQUE, 1 << 9
 
 # Controlword commands (§2.3).
