@@ -160,6 +160,20 @@ def replay(
     console.print(f"log: [bold]{shown(result.log_path)}[/bold]", soft_wrap=True)
 
 
+def _first_point_profile(spec):
+    """The profile of a sweep's first strategy with its --set overrides, as a guide to the kernels its
+    points compile; None where it does not load (planning then says why, in its own words)."""
+    from hilctl.profile import load_profile
+
+    try:
+        lp = load_profile(spec.profile, spec.sets)
+    except HilctlError:
+        return None
+    if spec.controllers:
+        lp.profile.controllers = list(spec.controllers)
+    return lp
+
+
 @app.command()
 @interruptible
 def sweep(
@@ -221,11 +235,8 @@ def sweep(
             raise HilctlError("--replay takes the recording's own profile: drop --profile")
         plan_ = plan_replay(spec, replay, max_points)
     else:
-        from hilctl.profile import load_profile
-
-        # Planning builds each point's Experiment: the first compiles the kernels, whose types are those of
-        # any simulated profile, the shipped one's.
-        with compiled_on_two_cores(load_profile("sim")):
+        # Planning builds each point's Experiment: the first compiles the kernels.
+        with compiled_on_two_cores(_first_point_profile(spec)):
             plan_ = plan(spec, max_points)
     folder = open_folder(plan_, out, no_logs)
     todo = len(plan_.points) - len(folder.finished)

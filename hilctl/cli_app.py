@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import enum
 import functools
+import os
 import signal
 import sys
 import threading
@@ -116,9 +117,10 @@ def interruptible(command):
 
 @contextmanager
 def compiled_on_two_cores(lp):
-    """Around a command's first Experiment: on the first run after an install it says it compiles, and in
-    simulation all kernels but the observer's compile in a second process meanwhile
-    (hilctl.experiment.compile_beside), which ends with the block."""
+    """Around a command's first Experiment: on the first run after an install it says it compiles; and
+    where there are two cores for it, a simulation whose first strategy has an observer compiles every
+    other kernel in a second process meanwhile (hilctl.experiment.compile_beside), which ends with the
+    block. lp: the command's profile (None: no second process)."""
     from hilctl.jit import cache_is_cold
 
     if not cache_is_cold():
@@ -127,7 +129,7 @@ def compiled_on_two_cores(lp):
     console.print("[dim]First run after installing: compiling the control kernels and the dynamics "
                   "(≈ 15 s, once).[/dim]")
     helper = None
-    if lp.profile.plant.kind == "sim":
+    if lp is not None and _helps(lp):
         from hilctl.experiment import compile_beside
 
         helper = compile_beside(lp)
@@ -135,8 +137,20 @@ def compiled_on_two_cores(lp):
         yield
     finally:
         if helper is not None:
+            helper.stdin.close()
             helper.kill()
             helper.wait()
+
+
+def _helps(lp) -> bool:
+    """A second compiling process shortens the first run: a simulation, an observer to compile beside it
+    (without one, both would compile the same kernels), and a second core."""
+    p = lp.profile
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return p.plant.kind == "sim" and p.observer_for(p.controllers[0]) != "none" and cores >= 2
 
 
 def checkpoint() -> None:

@@ -10,6 +10,7 @@ import platform
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -116,22 +117,35 @@ def run_metadata(lp: LoadedProfile, controller: str, observer: str, robot: Robot
 
 def compile_beside(lp: LoadedProfile) -> subprocess.Popen:
     """The first run after an install compiles its kernels: all but the observer's in a second process
-    (started now: `compile_without_observer`), while this one starts with the observer's, the longest
-    (an EKF-ESO's ≈ 9 s). An Experiment compiles its observer's kernels first and builds its plant last,
-    so it finds the others in the cache; were the helper slower, this process compiles them itself, and
-    nothing waits for it. The caller ends it once its experiments are built.
+    (started now: `compile_helper`), while this one starts with the observer's, the longest (an EKF-ESO's
+    ≈ 9 s). An Experiment compiles its observer's kernels first and builds its plant last, so it finds the
+    others in the cache; were the helper slower, this process compiles them itself, and nothing waits for
+    it. The caller ends it once its experiments are built, by closing its stdin; so does this process's
+    death, however it comes.
 
     Its own session, output discarded: a Ctrl-C meant for the run neither reaches it nor prints from it."""
     helper = subprocess.Popen(
-        [sys.executable, "-c", "import pickle, sys; from hilctl.experiment import compile_without_observer; "
-                               "compile_without_observer(pickle.load(sys.stdin.buffer))"],
+        [sys.executable, "-c", "import sys; del sys.path[0]; "  # not the working directory's modules
+                               "from hilctl.experiment import compile_helper; compile_helper()"],
         stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         helper.stdin.write(pickle.dumps(lp))
-        helper.stdin.close()
+        helper.stdin.flush()
     except OSError:  # it died at once: this process compiles everything itself
         pass
     return helper
+
+
+def compile_helper() -> None:
+    """`compile_beside`'s process: the profile from stdin, then its kernels; it ends at stdin's end."""
+    lp = pickle.load(sys.stdin.buffer)
+
+    def end_with_stdin() -> None:
+        sys.stdin.buffer.read()
+        os._exit(0)
+
+    threading.Thread(target=end_with_stdin, name="compile-helper-stdin", daemon=True).start()
+    compile_without_observer(lp)
 
 
 def compile_without_observer(lp: LoadedProfile) -> None:

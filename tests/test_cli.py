@@ -560,6 +560,19 @@ def test_a_bus_where_nothing_answers_refuses_torque():
         cli_run.preflight(_Exp(session), yes=True)
 
 
+def compile_helpers(cache: Path) -> list[bytes]:
+    """The command lines of the first-run compiling helpers whose NUMBA_CACHE_DIR is `cache` (a test's)."""
+    ours, found = f"NUMBA_CACHE_DIR={cache}".encode(), []
+    for proc in Path("/proc").glob("[0-9]*"):
+        try:
+            cmdline = (proc / "cmdline").read_bytes()
+            if b"compile_helper" in cmdline and ours in (proc / "environ").read_bytes().split(b"\0"):
+                found.append(cmdline)
+        except OSError:  # a process that ended meanwhile, or another user's
+            pass
+    return found
+
+
 def test_a_first_run_says_it_compiles_before_it_does_and_leaves_no_helper(tmp_path):
     """An empty kernel cache: the note comes first (it once came after the compilation it announced), the
     run completes with the simulated arm's kernels compiled beside it, and no compiling process outlives
@@ -568,16 +581,31 @@ def test_a_first_run_says_it_compiles_before_it_does_and_leaves_no_helper(tmp_pa
     first = ok(hilctl("run", "-p", "sim", "--duration", "0.05", cwd=tmp_path, env=env, timeout=900))
     assert first.out.index("First run after installing") < first.out.index("sim · e-e-nftsmc")
     assert any((tmp_path / "cache").rglob("sim.rk4_periods-*.nbi"))
-    helpers = []
-    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
-        try:
-            if b"hilctl.experiment import compile_without_observer" in cmdline.read_bytes():
-                helpers.append(cmdline.parent.name)
-        except OSError:  # a process that ended meanwhile
-            pass
-    assert helpers == []
+    assert compile_helpers(tmp_path / "cache") == []
     again = ok(hilctl("run", "-p", "sim", "--duration", "0.05", cwd=tmp_path, env=env, timeout=300))
     assert "First run" not in again.out
+
+
+def test_a_first_runs_compiling_helper_ends_when_the_command_is_killed(tmp_path):
+    """SIGKILL to the command while it compiles (no `finally` of its own runs): the helper, in a session of
+    its own, sees its stdin end and stops, rather than compiling on as an orphan."""
+    cache = tmp_path / "cache"
+    proc = start("run", "-p", "sim", "--duration", "0.05", cwd=tmp_path, env={"NUMBA_CACHE_DIR": str(cache)},
+                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def helper_up():
+        if proc.poll() is not None:
+            raise AssertionError(f"the command ended (exit {proc.returncode}) before its helper was seen")
+        return compile_helpers(cache)
+
+    try:
+        wait_until(helper_up, 120, what="the helper")
+    finally:
+        proc.kill()
+        proc.wait()
+    # At stdin's end it exits at once; left to finish its compilation it would take ten seconds or more
+    # (on the fastest of these machines), and longer the slower the machine.
+    wait_until(lambda: not compile_helpers(cache), 5, what="the helper gone within 5 s of the command")
 
 
 def test_the_first_run_note_looks_in_numbas_cache_dir_where_one_is_set(tmp_path, monkeypatch):
