@@ -214,10 +214,19 @@ def signals_held():
     try:
         yield
     finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
+        _put_back(list(previous.items()))
         for signum in dict.fromkeys(noted):
             signal.raise_signal(signum)  # the handler of before runs now (e.g. KeyboardInterrupt)
+
+
+def _put_back(handlers: list) -> None:
+    """Every handler back, even where one already back runs meanwhile and raises (a Ctrl-C landing between
+    two of them): a handler left noting would swallow that signal from then on."""
+    if handlers:
+        try:
+            signal.signal(*handlers[0])
+        finally:
+            _put_back(handlers[1:])
 
 
 class Timing:

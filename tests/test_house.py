@@ -106,15 +106,18 @@ def test_no_module_is_over_600_lines(path):
 
 
 def _slice_assignments(path: Path) -> list[str]:
-    """`a[i:j] = b` (b not a constant) inside a compiled kernel (a function decorated `@kernel`)."""
+    """`a[i:j] = b` or `a[i:j] += b` (b not a constant: it may be an array) inside a compiled kernel (a
+    function decorated `@kernel` or `@jit.kernel`)."""
     found = []
     for fn in ast.walk(ast.parse(path.read_text())):
-        if not (isinstance(fn, ast.FunctionDef) and any(isinstance(d, ast.Name) and d.id == "kernel"
-                                                        for d in fn.decorator_list)):
+        if not (isinstance(fn, ast.FunctionDef) and any(
+                isinstance(d, ast.Name) and d.id == "kernel" or isinstance(d, ast.Attribute) and d.attr == "kernel"
+                for d in fn.decorator_list)):
             continue
         for node in ast.walk(fn):
-            if isinstance(node, ast.Assign) and not isinstance(node.value, ast.Constant):
-                targets = [t for target in node.targets
+            if isinstance(node, (ast.Assign, ast.AugAssign)) and not isinstance(node.value, ast.Constant):
+                written = node.targets if isinstance(node, ast.Assign) else [node.target]
+                targets = [t for target in written
                            for t in (target.elts if isinstance(target, ast.Tuple) else [target])]
                 if any(isinstance(t, ast.Subscript) and any(isinstance(s, ast.Slice) for s in ast.walk(t.slice))
                        for t in targets):

@@ -442,6 +442,37 @@ def test_after_sigkill_report_recovers_the_log(tmp_path, profile):
     assert len(log.k) == recovered["cycles"] and [e["kind"] for e in log.events if e["kind"] != "info"][:1] == ["start"]
 
 
+def test_a_ctrl_c_while_the_held_signals_handlers_go_back_leaves_every_one_back(monkeypatch):
+    """A Ctrl-C whose handler runs (and raises) as soon as its handler is back, before the others are:
+    SIGTERM and SIGHUP must not stay with the handler that only notes them, which would swallow them."""
+    from hilctl import loop
+
+    def mine(signum, frame):
+        pass
+
+    before = {s: signal.signal(s, mine) for s in loop.HELD_SIGNALS}
+    real, phase = signal.signal, []
+
+    def interrupted_once(signum, handler):
+        old = real(signum, handler)
+        if phase == ["block done"]:  # the first handler put back
+            phase.append(signum)
+            raise KeyboardInterrupt
+        return old
+
+    try:
+        monkeypatch.setattr(signal, "signal", interrupted_once)
+        with pytest.raises(KeyboardInterrupt):
+            with loop.signals_held():
+                phase.append("block done")
+        monkeypatch.undo()
+        assert {s: signal.getsignal(s) for s in loop.HELD_SIGNALS} == {s: mine for s in loop.HELD_SIGNALS}
+    finally:
+        monkeypatch.undo()
+        for s, handler in before.items():
+            signal.signal(s, handler)
+
+
 def test_a_ctrl_c_during_the_stop_sequence_waits_until_the_motors_are_disabled(tmp_path, monkeypatch):
     """A Ctrl-C that arrives while the motors are being shut down (here: sent by the shut-down itself) is held
     until the sequence, the stop event and the log's closing are done, then interrupts."""
