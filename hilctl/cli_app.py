@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import enum
 import functools
-import os
 import signal
 import sys
 import threading
@@ -145,12 +144,10 @@ def compiled_on_two_cores(lp):
 def _helps(lp) -> bool:
     """A second compiling process shortens the first run: a simulation, an observer to compile beside it
     (without one, both would compile the same kernels), and a second core."""
+    from hilctl.sweep import default_workers  # the cores this process may use
+
     p = lp.profile
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
-    return p.plant.kind == "sim" and p.observer_for(p.controllers[0]) != "none" and cores >= 2
+    return p.plant.kind == "sim" and p.observer_for(p.controllers[0]) != "none" and default_workers() >= 2
 
 
 def checkpoint() -> None:
