@@ -133,10 +133,18 @@ class BlockWriter:
         self._added(channel, len(datas), min(log_times), max(log_times))
 
     def add_block(self, channel: int, log_times: np.ndarray, payloads: np.ndarray, sequences: np.ndarray) -> None:
-        """Messages of one channel, payloads (B, size) uint8; publish time = log time."""
+        """Messages of one channel, payloads (B, size) uint8; publish time = log time. A block that would
+        take the chunk past chunk_size is split there: a writer that fell behind hands over up to
+        log_writer.BLOCK cycles at once, ≈ 1.3 MB, and one chunk of them would be lost whole to a kill or
+        a full disk."""
+        record = _MESSAGE_RECORD.size + payloads.shape[1]
+        while len(payloads):
+            n = max(1, -(-(self.chunk_size - len(self._chunk)) // record))  # what fills the chunk, rounded up
+            self._add_records(channel, log_times[:n], payloads[:n], sequences[:n])
+            log_times, payloads, sequences = log_times[n:], payloads[n:], sequences[n:]
+
+    def _add_records(self, channel: int, log_times: np.ndarray, payloads: np.ndarray, sequences: np.ndarray) -> None:
         count, size = payloads.shape
-        if not count:
-            return
         records = np.empty(count, _message_dtype(size))
         records["op"], records["length"], records["channel"] = Opcode.MESSAGE, _MESSAGE_HEAD + size, channel
         records["sequence"], records["log_time"] = sequences, log_times

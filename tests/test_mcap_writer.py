@@ -78,3 +78,25 @@ def test_message_indexes_point_at_their_messages():
                 checked += 1
             j += 1
     assert checked == len(expected) == 5 * 37 + 5 + 2  # blocks of 37, five events and two more
+
+
+def test_a_block_larger_than_a_chunk_is_split_so_that_no_chunk_grows_past_its_size():
+    """A writer that fell behind hands over one big block (here 1024 messages of 1.3 kB, ≈ 1.3 MB): it
+    goes into chunks of at most chunk_size and one message more, not into one chunk five times that (all
+    of it lost to a kill or a full disk before the chunk is written); every message reads back."""
+    chunk_size, size, count = 256 * 1024, 1300, 1024
+    out = io.BytesIO()
+    w = BlockWriter(out, chunk_size=chunk_size)
+    w.start(profile="", library="test")
+    channel = w.register_channel("/block", "raw", w.register_schema("s", "jsonschema", b"{}"))
+    rng = np.random.default_rng(5)
+    payloads = rng.integers(0, 256, (count, size), dtype=np.uint8)
+    times = np.arange(count, dtype=np.uint64) * 1000
+    w.add_block(channel, times, payloads, np.arange(count, dtype=np.uint32))
+    w.finish()
+    reader = make_reader(io.BytesIO(out.getvalue()), validate_crcs=True)
+    chunks = reader.get_summary().chunk_indexes
+    assert len(chunks) >= count * (size + 31) // chunk_size
+    assert all(c.uncompressed_size < chunk_size + size + 31 for c in chunks)
+    got = [(m.log_time, m.sequence, m.data) for _, _, m in reader.iter_messages()]
+    assert got == [(int(t), s, payloads[s].tobytes()) for s, t in enumerate(times)]
