@@ -38,6 +38,7 @@ from hilctl.model import Robot
 from hilctl.plants import PlantKind, plant_kind
 from hilctl.profile import LoadedProfile
 from hilctl.safety import Shaper, Supervisor
+from hilctl.sim_cycles import CompiledCycles
 from hilctl.stats import JointSummary, RunStats
 from hilctl.trajectory import BlendFromPose
 from hilctl.uncertainty import draw
@@ -165,13 +166,16 @@ class Experiment:
 
     def __init__(self, lp: LoadedProfile, controller: str, emulate: bool | str = False,
                  interface: str | None = None, channel: str | None = None, paced: bool = False,
-                 trajectory: seams.Trajectory | None = None, early_emulator: bool = True):
+                 trajectory: seams.Trajectory | None = None, early_emulator: bool = True,
+                 compiled_cycles: bool = True):
         """emulate: False (the profile's bus), True (an emulated arm in its own process; in this one on
         `interface` virtual), or one of hilctl.canrun.EMULATE_MODES. paced: a simulation runs at the wall
         clock's pace (a live view) instead of as fast as it can. trajectory: a reference to follow instead
         of the profile's (an identification's excitation), with `sample(t)` and `start_from(q0)`.
         early_emulator: an emulated arm in its own process starts now, its start-up beside this one's
-        loading of the kernels, rather than at connect() (a CLI with several runs starts the first only)."""
+        loading of the kernels, rather than at connect() (a CLI with several runs starts the first only).
+        compiled_cycles: False runs every cycle in the loop's Python, even where hilctl.sim_cycles could
+        run them compiled (the tests that hold the two together)."""
         p = lp.profile
         self.lp, self.controller = lp, controller
         self.plant_kind: PlantKind = (kind := plant_kind(lp))
@@ -235,6 +239,9 @@ class Experiment:
             # Built after the kernels: on a first run its own may be compiling meanwhile beside this process
             # (compile_beside).
             self.plant: seams.Plant | None = make_plant(lp, robot, self.dt) if kind.from_profile else None
+            self.stretches = None if self.plant is None or not compiled_cycles else CompiledCycles.of(
+                self.plant, parts["observer"], parts["controller"], trajectory, parts["shaper"], parts["supervisor"],
+                self.stats, clock)
         except BaseException:
             self.close()
             raise
@@ -344,7 +351,9 @@ class Experiment:
                 # bus reader and the log writer must give it back within a fraction of one.
                 sys.setswitchinterval(GIL_SWITCH_S)
 
-            outcome = run_loop(LoopParts(log=log, plant=self.plant, **self.parts), progress,
+            # A live view's tee takes its cycles one by one: no compiled stretches then.
+            stretches = self.stretches if self.live is None else None
+            outcome = run_loop(LoopParts(log=log, plant=self.plant, stretches=stretches, **self.parts), progress,
                                prepare=tune if realtime else None)
         finally:
             with signals_held():  # a Ctrl-C now would leave the log unfinished

@@ -147,7 +147,8 @@ class RunLog:
         self._writer.frame(float(t), direction, msg)
 
     def write_cycles(self, k: np.ndarray, t: np.ndarray, values: np.ndarray) -> None:
-        """Many cycles at once (N,), (N,), (N, fields, joints): for a writer without a deadline (a replay)."""
+        """Many cycles at once (N,), (N,), (N, fields, joints): for a writer without a deadline (a replay, a
+        simulation's compiled stretches)."""
         values = np.array(values, dtype=np.float64, order="C")
         if values.shape[1:] != self._shape or len(k) != len(values) or len(t) != len(values):
             raise ValueError(f"write_cycles expects (N, {self._shape[0]}, {self._shape[1]}) values and N k, t")
@@ -204,6 +205,9 @@ class _WriterThread:
 
     def cycles(self, k: np.ndarray, t: np.ndarray, values: np.ndarray) -> None:
         for at in range(0, len(values), BLOCK):
+            if self.log.lossless:  # as room_for_a_cycle: a simulation's stretches wait for the disk
+                while self._queue.qsize() >= MAX_QUEUED // BLOCK and self.log.failed is None:
+                    time.sleep(self._poll_s)
             self._queue.put((k[at:at + BLOCK], t[at:at + BLOCK], values[at:at + BLOCK]))
 
     def event(self, t: float, data: bytes) -> None:

@@ -41,6 +41,8 @@ class LoopParts:
     stats: seams.Stats
     inertia_times: Callable[[np.ndarray, np.ndarray], np.ndarray]
     n_cycles: int
+    # A simulated run's compiled stretches of cycles (hilctl.sim_cycles.CompiledCycles), or None.
+    stretches: seams.Stretches | None = None
 
 
 @dataclass
@@ -89,7 +91,24 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
         traj.start_from(y)
         log.event(0.0, "start", "run started", f"{parts.n_cycles} cycles")
         clock.start()
+        in_python = -1  # the cycle a compiled stretch stopped before, since it faults: told and logged here
         while (k := clock.k) < parts.n_cycles:
+            if parts.stretches is not None and k != in_python:
+                ran, rows, faults_next = parts.stretches.run(k, parts.n_cycles)
+                if ran:
+                    cycle = written = k + ran - 1
+                    t = cycle * clock.dt
+                    tau = parts.stretches.tau.copy()
+                    ks = np.arange(k, k + ran)
+                    log.write_cycles(ks, ks * clock.dt, rows)
+                    done += ran
+                    if log.failed is not None:
+                        raise LogError(f"log writer failed: {log.failed}")
+                    if progress is not None and (last := cycle // progress_every * progress_every) >= k:
+                        progress(last)
+                if faults_next:
+                    in_python = k + ran
+                continue
             periods, cycle = k - cycle, k  # more than one where a real-time clock skipped periods
             t = clock.now()
             t_read = perf()

@@ -58,6 +58,7 @@ class NominalDynamics:
         self._weightless = pin.Model(model)
         self._weightless.gravity = pin.Motion.Zero()
         self._weightless_data = self._weightless.createData()
+        self._no_gravity = np.zeros(6)
         self.chain = serial_chain(model)
         if self.chain is not None:
             n = self.n
@@ -88,8 +89,12 @@ class NominalDynamics:
         return ddq, ddq_dq, ddq_dv - minv * self.friction.slope(v)
 
     def inertia_times(self, q, x):
-        """M0(q)·x. Pinocchio's for every model: one call from Python either way (measured no faster
-        compiled), and one compiled kernel less to build on the first run."""
+        """M0(q)·x: the RNEA without gravity at q̇ = 0 (compiled for a serial chain: the one a simulation's
+        compiled cycles compute, hilctl.sim_cycles)."""
+        if self.chain is not None:
+            out = np.empty(self.n)
+            rigidbody.rnea(self.chain.links, self._no_gravity, q, self._zero, x, out)
+            return out
         return pin.rnea(self._weightless, self._weightless_data, q, self._zero, x)
 
 

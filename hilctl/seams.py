@@ -121,6 +121,10 @@ class CycleLog(Protocol):
 
     def write_cycle(self, k: int, t: float, values: np.ndarray) -> None: ...
 
+    def write_cycles(self, k: np.ndarray, t: np.ndarray, values: np.ndarray) -> None:
+        """Many cycles at once, (N,), (N,), (N, fields, joints): a simulation's compiled stretches (a log
+        without it, such as the live view's tee, runs with none)."""
+
     def event(self, t: float, kind: str, reason: str = "", detail: str = "") -> None: ...
 
     def record(self, topic: str, t: float, payload: dict) -> None: ...
@@ -150,6 +154,16 @@ class LogFactory(Protocol):
     def __call__(self, path: Path, n_joints: int, with_truth: bool, metadata: dict[str, str], *,
                  lossless: bool, extra_topics: tuple[str, ...], records: dict[str, dict[str, str]],
                  own_process: bool) -> Log: ...
+
+
+class Stretches(Protocol):
+    """Cycles run many at a time in compiled code, with the parts' own kernels (hilctl.sim_cycles)."""
+
+    tau: np.ndarray  # the torque the last cycle applied
+
+    def run(self, k: int, stop: int) -> tuple[int, np.ndarray, bool]:
+        """Cycles from k, fewer than stop − k where it chooses: (how many ran, their rows, whether the next
+        one faults and must run in the loop's Python); every part's state and the clock brought up to date."""
 
 
 class Stats(Protocol):

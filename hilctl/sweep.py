@@ -76,13 +76,24 @@ class MemoryLog:
     def write_cycle(self, k: int, t: float, values: np.ndarray) -> None:
         if values.shape != self._rows.shape[1:]:
             raise ValueError(f"write_cycle expects shape {self._rows.shape[1:]}, got {values.shape}")
-        if self._n == len(self._k):
+        self._make_room(1)
+        self._k[self._n], self._t[self._n], self._rows[self._n] = k, t, values
+        self._n += 1
+
+    def write_cycles(self, k: np.ndarray, t: np.ndarray, values: np.ndarray) -> None:
+        if values.shape[1:] != self._rows.shape[1:] or len(k) != len(values) or len(t) != len(values):
+            raise ValueError(f"write_cycles expects (N, {', '.join(map(str, self._rows.shape[1:]))}) values and N k, t")
+        m = len(values)
+        self._make_room(m)
+        self._k[self._n:self._n + m], self._t[self._n:self._n + m], self._rows[self._n:self._n + m] = k, t, values
+        self._n += m
+
+    def _make_room(self, m: int) -> None:
+        while self._n + m > len(self._k):
             grow = len(self._k)
             self._k = np.concatenate([self._k, np.zeros(grow, np.int64)])
             self._t = np.concatenate([self._t, np.zeros(grow)])
             self._rows = np.concatenate([self._rows, np.zeros((grow, *self._rows.shape[1:]))])
-        self._k[self._n], self._t[self._n], self._rows[self._n] = k, t, values
-        self._n += 1
 
     def event(self, t: float, kind: str, reason: str = "", detail: str = "") -> None:
         if kind not in EVENT_KINDS:

@@ -238,7 +238,10 @@ def test_a_burst_of_late_replies_stops_the_run_safely(tmp_path, profile):
 
 
 def nan_from_cycle(monkeypatch, exp: Experiment, k_bad: int, joint: int) -> None:
-    """The test hook: the controller's torque turns NaN on one joint from cycle k_bad on."""
+    """The test hook: the controller's torque turns NaN on one joint from cycle k_bad on. It replaces the
+    controller's call from the loop's Python, so the run takes every cycle there (a simulation's compiled
+    stretches call the law's kernel itself)."""
+    exp.stretches = None
     controller = exp.parts["controller"]
     real, calls = controller.compute, [0]
 

@@ -97,7 +97,7 @@ def test_ee_nftsmc_tracks_the_sim_profile(tmp_path):
 
 
 def test_the_disturbance_torque_from_rnea_equals_the_mass_matrix_product(tmp_path):
-    """d̂ = M0(q̂)·â is logged as RNEA(q, 0, â) of a weightless copy; it must equal the CRBA mass matrix times â."""
+    """d̂ = M0(q̂)·â is logged as the RNEA without gravity at q̇ = 0; it must equal the CRBA mass matrix times â."""
     from hilctl.observers import NominalDynamics
 
     exp = Experiment(load_profile("sim", [f"log.dir={tmp_path}"]), "e-e-nftsmc")
@@ -145,3 +145,83 @@ def test_the_compiled_dynamics_give_the_pinocchio_loops_trajectories(tmp_path, m
     for name, expected in reference.fields.items():
         scale = max(1.0, float(np.max(np.abs(expected))))
         np.testing.assert_allclose(fast.fields[name], expected, rtol=0, atol=1e-9 * scale, err_msg=name)
+
+
+def _both_loops(tmp_path, controller, *overrides):
+    """The same run with its cycles in compiled stretches (hilctl.sim_cycles) and all in the loop's Python."""
+    results = []
+    for compiled in (True, False):
+        lp = load_profile("sim", [f"log.dir={tmp_path / str(compiled)}", *overrides])
+        exp = Experiment(lp, controller, compiled_cycles=compiled)
+        assert (exp.stretches is not None) == compiled
+        result = exp.run()
+        results.append((result, read_log(result.log_path)))
+    return results
+
+
+def _assert_the_same_run(stretched, python):
+    (fast, fast_log), (slow, slow_log) = stretched, python
+    assert fast.outcome.cycles == slow.outcome.cycles and fast.outcome.reason == slow.outcome.reason
+    assert np.array_equal(fast_log.k, slow_log.k) and np.array_equal(fast_log.t, slow_log.t)
+    assert fast_log.fields.keys() == slow_log.fields.keys()
+    for name, expected in slow_log.fields.items():
+        assert np.array_equal(fast_log.fields[name], expected), name
+    for name in ("rms_e", "max_e", "mean_e_after", "rms_tau", "peak_tau"):
+        assert np.array_equal(getattr(fast.summary, name), getattr(slow.summary, name), equal_nan=True), name
+    assert [(e["t"], e["kind"], e["reason"], e["detail"]) for e in fast_log.events] == \
+        [(e["t"], e["kind"], e["reason"], e["detail"]) for e in slow_log.events]
+
+
+@pytest.mark.parametrize("controller", STRATEGIES)
+@pytest.mark.parametrize("overrides", [(), ("robot.urdf=arm6_dm", "robot.armature=0.02", "safety.torque_limit=40")],
+                         ids=["ur5", "arm6_dm"])
+def test_the_compiled_cycles_log_what_the_python_loop_logs_to_the_last_bit(tmp_path, controller, overrides):
+    """Rule 1 of issue 19 for hilctl.sim_cycles: the same kernels in the same order on the same values, so
+    not close but equal: every logged field, the times, the summary and the events. 1.2 s crosses a block
+    of the measurement noise (1024 draws) and the transient is set inside the run."""
+    _assert_the_same_run(*_both_loops(tmp_path, controller, "duration_s=1.2", "transient_s=0.5", *overrides))
+
+
+@pytest.mark.parametrize("overrides", [
+    ("observer.kind=kf-eso",),
+    ("plant.quantization=1e-4", "plant.substeps=3"),
+    ("plant.noise_std=0", "safety.torque_rate_limit=2000", "trajectory.offset=0.3", "trajectory.phase=0.5"),
+], ids=["kf-eso", "quantized-substeps", "noiseless-rate-limited"])
+def test_the_compiled_cycles_take_every_setting_the_python_loop_takes(tmp_path, overrides):
+    _assert_the_same_run(*_both_loops(tmp_path, "e-e-nftsmc", "duration_s=0.6", *overrides))
+
+
+@pytest.mark.parametrize("controller, overrides, reason", [
+    ("e-e-nftsmc", ("safety.max_tracking_error=0.01",), "tracking error"),
+    ("nftsmc", ("safety.max_tracking_error=0.01",), "tracking error"),
+    ("e-e-nftsmc", ("disturbance.scale=40",), "velocity"),
+])
+def test_a_cycle_that_faults_inside_a_compiled_stretch_is_told_and_logged_as_the_python_loop_does(
+        tmp_path, controller, overrides, reason):
+    """The stretch stops before the refused cycle, puts back what it changed, and the loop runs that cycle
+    itself: the same fault, on the same cycle, with the same last row logged (no torque applied)."""
+    stretched, python = _both_loops(tmp_path, controller, "duration_s=1", *overrides)
+    _assert_the_same_run(stretched, python)
+    result, log = stretched
+    assert result.outcome.fault and reason in result.outcome.reason
+    assert 1 < result.outcome.cycles < 1000 and np.all(log.fields["tau_applied"][-1] == 0.0)
+
+
+def test_only_a_run_whose_every_part_has_a_compiled_form_gets_compiled_stretches(tmp_path, monkeypatch):
+    """The rest (here a reference blended from the start pose, a run paced to the wall clock, a model
+    Pinocchio's algorithms serve) runs every cycle in the loop's Python, as before."""
+    from hilctl import rigidbody
+
+    def stretches(*overrides, **kwargs):
+        lp = load_profile("sim", [f"log.dir={tmp_path}", "duration_s=0.1", *overrides])
+        return Experiment(lp, "e-e-nftsmc", **kwargs).stretches
+
+    assert stretches() is not None
+    assert stretches("trajectory.blend_s=0.5") is None
+    assert stretches(paced=True) is None
+
+    def refuse(model):
+        raise rigidbody.UnsupportedModel("forced: Pinocchio's path")
+
+    monkeypatch.setattr(rigidbody.SerialChain, "of", staticmethod(refuse))
+    assert stretches() is None
