@@ -115,15 +115,20 @@ def interruptible(command):
 
 
 @contextmanager
-def compiled_on_two_cores(lp):
+def compiled_on_two_cores(lp, leave_stretches: bool = False):
     """Around a command's first Experiment: on the first run after an install it says it compiles; and
     where there are two cores for it, a simulation whose first strategy has an observer compiles every
     other kernel in a second process meanwhile (hilctl.experiment.compile_beside), which ends with the
-    block. lp: the command's profile (None: no second process)."""
+    block. lp: the command's profile (None: no second process).
+
+    Yields whether the block's Experiments compile a simulation's stretches themselves (their
+    compiled_cycles): with leave_stretches, not where a helper runs, which goes on to compile them after
+    the block (≈ 5 s more, beside the run), so that this run's cycles run in the loop's Python and the
+    first run takes no longer than before them."""
     from hilctl.jit import cache_is_cold
 
     if not cache_is_cold():
-        yield
+        yield True
         return
     console.print("[dim]First run after installing: compiling the control kernels and the dynamics "
                   "(≈ 15 s, once).[/dim]")
@@ -132,10 +137,18 @@ def compiled_on_two_cores(lp):
         from hilctl.experiment import compile_beside
 
         helper = compile_beside(lp)
+    leave = helper is not None and leave_stretches
     try:
-        yield
+        yield not leave
+    except BaseException:
+        leave = False
+        raise
     finally:
-        if helper is not None:
+        if leave:
+            from hilctl.experiment import then_stretches
+
+            then_stretches(helper)
+        elif helper is not None:
             helper.stdin.close()
             helper.kill()
             helper.wait()

@@ -83,10 +83,10 @@ def run(
     paced = address is not None and not no_pace
     experiments: list = []
     try:
-        with compiled_on_two_cores(lp):
+        with compiled_on_two_cores(lp, leave_stretches=True) as compiled_cycles:
             for name in lp.profile.controllers:  # an emulated arm starts beside the first one's kernels only
                 experiments.append(Experiment(lp, name, emulate, interface, channel, paced,
-                                              early_emulator=not experiments))
+                                              early_emulator=not experiments, compiled_cycles=compiled_cycles))
         checkpoint()  # a Ctrl-C while the kernels loaded may have been swallowed: the run must not start
         writable_log_dir(lp)  # after every other check, so bad input leaves no folder; before the bus opens
         stop_on(signal.SIGTERM, signal.SIGHUP)

@@ -121,8 +121,9 @@ def compile_beside(lp: LoadedProfile) -> subprocess.Popen:
     (started now: `compile_helper`), while this one starts with the observer's, the longest (an EKF-ESO's
     ≈ 9 s). An Experiment compiles its observer's kernels first and builds its plant last, so it finds the
     others in the cache; were the helper slower, this process compiles them itself, and nothing waits for
-    it. The caller ends it once its experiments are built, by closing its stdin; so does this process's
-    death, however it comes.
+    it. The caller ends it once its experiments are built, by closing its stdin (`then_stretches` first:
+    it compiles a simulation's stretches after that, and ends when they are cached); so does this
+    process's death, however it comes.
 
     Its own session, output discarded: a Ctrl-C meant for the run neither reaches it nor prints from it."""
     helper = subprocess.Popen(
@@ -137,25 +138,44 @@ def compile_beside(lp: LoadedProfile) -> subprocess.Popen:
     return helper
 
 
+THEN_STRETCHES = b"then the stretches\n"  # what a command that leaves them to its helper writes last
+
+
+def then_stretches(helper: subprocess.Popen) -> None:
+    """Let the helper go on, once its own kernels are cached, to compile the simulation's stretches
+    (hilctl.sim_cycles): they link every observer's kernels, the command's too, which are cached by now. It
+    ends by itself when they are; the command does not wait for it."""
+    try:
+        helper.stdin.write(THEN_STRETCHES)
+        helper.stdin.close()
+    except OSError:  # it is gone: the next run compiles them
+        pass
+
+
 def compile_helper() -> None:
-    """`compile_beside`'s process: the profile from stdin, then its kernels; it ends at stdin's end."""
+    """`compile_beside`'s process: the profile from stdin, then its kernels; it ends at stdin's end, unless
+    told `then_stretches`, after which it finishes those and ends."""
     lp = pickle.load(sys.stdin.buffer)
 
     def end_with_stdin() -> None:
-        sys.stdin.buffer.read()
-        os._exit(0)
+        if sys.stdin.buffer.readline() != THEN_STRETCHES:
+            os._exit(0)
 
-    threading.Thread(target=end_with_stdin, name="compile-helper-stdin", daemon=True).start()
+    told = threading.Thread(target=end_with_stdin, name="compile-helper-stdin", daemon=True)
+    told.start()
     compile_without_observer(lp)
+    told.join()  # the command's word, or its end (which ends this process)
+    Experiment(lp, lp.profile.controllers[0]).close()
 
 
 def compile_without_observer(lp: LoadedProfile) -> None:
     """Compile (or load) the kernels of the profile's first strategy, its observer's aside: building the
-    Experiment runs each once."""
+    Experiment runs each once. Not the compiled stretches (hilctl.sim_cycles), which link every observer's
+    kernels, the EKF-ESO's too: the helper's last step, once the command has compiled its observer's."""
     profile = lp.profile.model_copy(deep=True)
     profile.observer.kind = "none"
     Experiment(LoadedProfile(profile=profile, source=lp.source, overridden=lp.overridden),
-               profile.controllers[0]).close()
+               profile.controllers[0], compiled_cycles=False).close()
 
 
 class Experiment:
@@ -235,7 +255,7 @@ class Experiment:
         self._emulator = start_emulator(lp, interface, channel, n) if emulate == "process" and early_emulator else None
         try:
             compile_kernels(parts["observer"], trajectory, parts["controller"], parts["supervisor"], parts["shaper"],
-                            robot.n)
+                            parts["inertia_times"], robot.n)
             # Built after the kernels: on a first run its own may be compiling meanwhile beside this process
             # (compile_beside).
             self.plant: seams.Plant | None = make_plant(lp, robot, self.dt) if kind.from_profile else None

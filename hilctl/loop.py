@@ -194,7 +194,8 @@ def _block(fields: tuple[str, ...], *names: str) -> slice | int:
 
 
 def compile_kernels(observer: seams.Observer, trajectory: seams.Trajectory, controller: seams.Controller,
-                    supervisor: seams.Supervisor, shaper: seams.Shaper, n: int) -> None:
+                    supervisor: seams.Supervisor, shaper: seams.Shaper,
+                    inertia_times: Callable[[np.ndarray, np.ndarray], np.ndarray], n: int) -> None:
     """One dry pass through a cycle's compute on a zero state. The first call of a compiled kernel
     compiles it (seconds, after an install) or loads it from the cache (≈ 0.3 s in all), which must
     happen before the bus is even opened, never in the first cycle of an arm holding itself up. The loop
@@ -208,6 +209,7 @@ def compile_kernels(observer: seams.Observer, trajectory: seams.Trajectory, cont
     except SafetyFault:
         pass  # a zero pose may well be outside the limits; only the compilation matters here
     shaper.shape(zero, zero, zero)
+    inertia_times(zero, zero)
     RunStats(n, 0.0).add(0.0, zero, zero)
 
 
