@@ -6,7 +6,8 @@ Prints medians over --repeat runs of:
   * `hilctl --help` and `hilctl run --profile sim` as whole commands (interpreter start included);
   * the loop of `--profile sim` in-process per simulated cycle, everything included (plant, observer,
     controller, shaping, supervision, ground truth, statistics, logging), with the 18-state EKF-ESO
-    and with the KF-ESO, and the speed-up over real time;
+    (its cycles in compiled stretches, hilctl/sim_cycles.py, and all in the loop's Python) and with the
+    KF-ESO, and the speed-up over real time;
   * the same with the log's write_cycle replaced by a no-op: the difference is what logging costs the
     control thread, the writer thread's share of the interpreter included; and the time of the
     write_cycle call itself (median, p99, max: it must never block);
@@ -45,10 +46,12 @@ def wall(cmd: list[str], repeat: int) -> float:
     return statistics.median(times)
 
 
-def loop_per_cycle(log_dir: str, repeat: int, *overrides: str) -> float:
+def loop_per_cycle(log_dir: str, repeat: int, *overrides: str, compiled: bool = True) -> float:
+    """s per cycle of Experiment.run (median of `repeat`); compiled=False: every cycle in the loop's Python."""
     times = []
     for _ in range(repeat):
-        exp = Experiment(load_profile("sim", [f"log.dir={log_dir}", *overrides]), "e-e-nftsmc")
+        exp = Experiment(load_profile("sim", [f"log.dir={log_dir}", *overrides]), "e-e-nftsmc",
+                         compiled_cycles=compiled)
         t0 = time.perf_counter()
         result = exp.run()
         times.append((time.perf_counter() - t0) / result.outcome.cycles)
@@ -56,7 +59,8 @@ def loop_per_cycle(log_dir: str, repeat: int, *overrides: str) -> float:
 
 
 def write_cycle_calls(log_dir: str) -> np.ndarray:
-    """Durations of every write_cycle call of one run, timed on the control thread."""
+    """Durations of every write_cycle call of one run in the loop's Python (a hardware run's hand-off),
+    timed on the control thread."""
     durations, original, perf = [], RunLog.write_cycle, time.perf_counter
 
     def timed(self, k, t, values):
@@ -66,7 +70,7 @@ def write_cycle_calls(log_dir: str) -> np.ndarray:
 
     RunLog.write_cycle = timed
     try:
-        Experiment(load_profile("sim", [f"log.dir={log_dir}"]), "e-e-nftsmc").run()
+        Experiment(load_profile("sim", [f"log.dir={log_dir}"]), "e-e-nftsmc", compiled_cycles=False).run()
     finally:
         RunLog.write_cycle = original
     return np.array(durations)
@@ -163,17 +167,20 @@ def main() -> None:
         run_s = wall([str(HILCTL), "run", "--profile", "sim", "--set", f"log.dir={tmp}"], args.repeat)
         print(f"whole commands (median of {args.repeat}):  hilctl --help {help_s:.2f} s   "
               f"hilctl run --profile sim {run_s:.2f} s")
-        for label, overrides in (("EKF-ESO", ()), ("KF-ESO", ("observer.kind=kf-eso",))):
-            per_cycle = loop_per_cycle(tmp, args.repeat, *overrides)
-            print(f"loop, {label:8s} {per_cycle * us:6.1f} µs per simulated 1 ms cycle = "
+        for label, overrides, compiled in (("EKF-ESO", (), True), ("EKF-ESO", (), False),
+                                           ("KF-ESO", ("observer.kind=kf-eso",), True)):
+            per_cycle = loop_per_cycle(tmp, args.repeat, *overrides, compiled=compiled)
+            how = "compiled stretches" if compiled else "the loop's Python"
+            print(f"loop, {label:8s} {how:18s} {per_cycle * us:6.1f} µs per simulated 1 ms cycle = "
                   f"{1e-3 / per_cycle:5.1f}× real time")
         with_log = loop_per_cycle(tmp, args.repeat)
-        original = RunLog.write_cycle
+        originals = RunLog.write_cycle, RunLog.write_cycles
         RunLog.write_cycle = lambda self, k, t, values: None
+        RunLog.write_cycles = lambda self, k, t, values: None
         try:
             without_log = loop_per_cycle(tmp, args.repeat)
         finally:
-            RunLog.write_cycle = original
+            RunLog.write_cycle, RunLog.write_cycles = originals
         calls = write_cycle_calls(tmp)
         print(f"logging   {with_log * us:6.1f} µs per cycle with the log, {without_log * us:.1f} without: "
               f"{(with_log - without_log) * us:+.1f} µs;  write_cycle call p50 {np.median(calls) * us:.1f} µs "

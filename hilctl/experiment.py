@@ -43,6 +43,7 @@ from hilctl.stats import JointSummary, RunStats
 from hilctl.trajectory import BlendFromPose
 from hilctl.uncertainty import draw
 
+YAML_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 GIL_SWITCH_S = 1e-3  # measured on the 2-core VM, 400 Hz: 100 µs thrashes (compute p50 ×2.5), 1 ms is best
 
 
@@ -96,7 +97,8 @@ def run_metadata(lp: LoadedProfile, controller: str, observer: str, robot: Robot
     return {
         "profile_name": lp.source.stem,
         "profile_source": str(lp.source),
-        "profile": yaml.safe_dump(resolved.model_dump(mode="json"), sort_keys=False),
+        # libyaml's emitter where PyYAML has it: the same text, a third of the time (a sweep writes one a point).
+        "profile": yaml.dump(resolved.model_dump(mode="json"), Dumper=YAML_DUMPER, sort_keys=False),
         "controller": controller,
         "observer": observer,
         "seed": str(lp.profile.seed),

@@ -130,16 +130,17 @@ class RunReport:
 
 
 def _config(meta: dict[str, str], t: np.ndarray) -> dict[str, str]:
-    profile = {}
-    try:
-        profile = yaml.safe_load(meta.get("profile", "")) or {}
-    except yaml.YAMLError:
-        pass
     keys = ("profile_name", "controller", "observer", "seed", "duration_s", "rate_hz", "plant",
             "hilctl_version", "pinocchio_version", "replay_of", "open_loop")
     config = {k: meta[k] for k in keys if k in meta}
-    if "plant" not in config and isinstance(profile, dict):
-        config["plant"] = str((profile.get("plant") or {}).get("kind", "unknown"))
+    if "plant" not in config:  # a log from before the key: the profile says (parsed only then: a sweep's
+        profile = {}           # point would spend more on it than on a second of its cycles)
+        try:
+            profile = yaml.safe_load(meta.get("profile", "")) or {}
+        except yaml.YAMLError:
+            pass
+        if isinstance(profile, dict):
+            config["plant"] = str((profile.get("plant") or {}).get("kind", "unknown"))
     if len(t) > 1 and "rate_hz" not in config:
         config["rate_hz"] = f"{1.0 / np.median(np.diff(t)):.6g}"
     return config
