@@ -122,9 +122,9 @@ def compiled_on_two_cores(lp, leave_stretches: bool = False):
     block. lp: the command's profile (None: no second process).
 
     Yields whether the block's Experiments compile a simulation's stretches themselves (their
-    compiled_cycles): with leave_stretches, not where a helper runs, which goes on to compile them after
-    the block (≈ 5 s more, beside the run), so that this run's cycles run in the loop's Python and the
-    first run takes no longer than before them."""
+    compiled_cycles). With leave_stretches, they do not on a first run: this run's cycles run in the
+    loop's Python, and a helper compiles the stretches after the block, beside the run (≈ 10 s, once),
+    so that the first run takes no longer than it did before them."""
     from hilctl.jit import cache_is_cold
 
     if not cache_is_cold():
@@ -132,12 +132,10 @@ def compiled_on_two_cores(lp, leave_stretches: bool = False):
         return
     console.print("[dim]First run after installing: compiling the control kernels and the dynamics "
                   "(≈ 15 s, once).[/dim]")
-    helper = None
-    if lp is not None and _helps(lp):
-        from hilctl.experiment import compile_beside
+    from hilctl.experiment import compile_beside, then_stretches
 
-        helper = compile_beside(lp)
-    leave = helper is not None and leave_stretches
+    helper = compile_beside(lp) if lp is not None and _helps(lp) else None
+    leave = leave_stretches and lp is not None and lp.profile.plant.kind == "sim"
     try:
         yield not leave
     except BaseException:
@@ -145,9 +143,7 @@ def compiled_on_two_cores(lp, leave_stretches: bool = False):
         raise
     finally:
         if leave:
-            from hilctl.experiment import then_stretches
-
-            then_stretches(helper)
+            then_stretches(helper or compile_beside(lp, stretches_only=True))
         elif helper is not None:
             helper.stdin.close()
             helper.kill()

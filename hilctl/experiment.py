@@ -118,14 +118,15 @@ def run_metadata(lp: LoadedProfile, controller: str, observer: str, robot: Robot
     }
 
 
-def compile_beside(lp: LoadedProfile) -> subprocess.Popen:
+def compile_beside(lp: LoadedProfile, stretches_only: bool = False) -> subprocess.Popen:
     """The first run after an install compiles its kernels: all but the observer's in a second process
     (started now: `compile_helper`), while this one starts with the observer's, the longest (an EKF-ESO's
     ≈ 9 s). An Experiment compiles its observer's kernels first and builds its plant last, so it finds the
     others in the cache; were the helper slower, this process compiles them itself, and nothing waits for
     it. The caller ends it once its experiments are built, by closing its stdin (`then_stretches` first:
     it compiles a simulation's stretches after that, and ends when they are cached); so does this
-    process's death, however it comes.
+    process's death, however it comes. stretches_only: none of the first part (a command that compiled
+    everything itself).
 
     Its own session, output discarded: a Ctrl-C meant for the run neither reaches it nor prints from it."""
     helper = subprocess.Popen(
@@ -133,7 +134,7 @@ def compile_beside(lp: LoadedProfile) -> subprocess.Popen:
                                "from hilctl.experiment import compile_helper; compile_helper()"],
         stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
-        helper.stdin.write(pickle.dumps(lp))
+        helper.stdin.write(pickle.dumps((lp, stretches_only)))
         helper.stdin.flush()
     except OSError:  # it died at once: this process compiles everything itself
         pass
@@ -157,7 +158,7 @@ def then_stretches(helper: subprocess.Popen) -> None:
 def compile_helper() -> None:
     """`compile_beside`'s process: the profile from stdin, then its kernels; it ends at stdin's end, unless
     told `then_stretches`, after which it finishes those and ends."""
-    lp = pickle.load(sys.stdin.buffer)
+    lp, stretches_only = pickle.load(sys.stdin.buffer)
 
     def end_with_stdin() -> None:
         if sys.stdin.buffer.readline() != THEN_STRETCHES:
@@ -165,7 +166,8 @@ def compile_helper() -> None:
 
     told = threading.Thread(target=end_with_stdin, name="compile-helper-stdin", daemon=True)
     told.start()
-    compile_without_observer(lp)
+    if not stretches_only:
+        compile_without_observer(lp)
     told.join()  # the command's word, or its end (which ends this process)
     Experiment(lp, lp.profile.controllers[0]).close()
 

@@ -573,20 +573,25 @@ def compile_helpers(cache: Path) -> list[bytes]:
     return found
 
 
-def test_a_first_run_says_it_compiles_before_it_does_and_its_helper_ends_once_the_stretches_are_cached(tmp_path):
+@pytest.mark.parametrize("controller", ["e-e-nftsmc", "nftsmc"])
+def test_a_first_run_says_it_compiles_before_it_does_and_its_helper_ends_once_the_stretches_are_cached(
+        tmp_path, controller):
     """An empty kernel cache: the note comes first (it once came after the compilation it announced), the
-    run completes with the simulated arm's kernels compiled beside it, its cycles in the loop's Python; the
-    helper goes on to compile the compiled stretches and ends by itself once they are cached; the next run
-    finds everything cached, says nothing, and runs its cycles in those stretches."""
+    run completes with its cycles in the loop's Python (with an observer, the simulated arm's kernels
+    compiled beside it); a helper then compiles the compiled stretches (without an observer, one started
+    for them alone) and ends by itself once they are cached; the next run finds everything cached, says
+    nothing, and compiles nothing."""
     cache = tmp_path / "cache"
     env = {"NUMBA_CACHE_DIR": str(cache)}
-    first = ok(hilctl("run", "-p", "sim", "--duration", "0.05", cwd=tmp_path, env=env, timeout=900))
-    assert first.out.index("First run after installing") < first.out.index("sim · e-e-nftsmc")
+    first = ok(hilctl("run", "-p", "sim", "-c", controller, "--duration", "0.05", cwd=tmp_path, env=env,
+                      timeout=900))
+    assert first.out.index("First run after installing") < first.out.index(f"sim · {controller}")
     assert any(cache.rglob("sim.rk4_periods-*.nbi"))
     wait_until(lambda: not compile_helpers(cache), 600, what="the helper done with the stretches")
     assert any(cache.rglob("sim_cycles.run_cycles-*.nbi"))
     cached = {path: path.stat().st_mtime_ns for path in cache.rglob("*.nbi")}
-    again = ok(hilctl("run", "-p", "sim", "--duration", "0.05", cwd=tmp_path, env=env, timeout=300))
+    again = ok(hilctl("run", "-p", "sim", "-c", controller, "--duration", "0.05", cwd=tmp_path, env=env,
+                      timeout=300))
     assert "First run" not in again.out
     assert {path: path.stat().st_mtime_ns for path in cache.rglob("*.nbi")} == cached  # nothing compiled again
 
