@@ -115,34 +115,43 @@ def interruptible(command):
 
 
 @contextmanager
-def compiled_on_two_cores(lp, leave_stretches: bool = False):
+def compiled_on_two_cores(lp, stretches: str | None = None):
     """Around a command's first Experiment: on the first run after an install it says it compiles; and
     where there are two cores for it, a simulation whose first strategy has an observer compiles every
     other kernel in a second process meanwhile (hilctl.experiment.compile_beside), which ends with the
     block. lp: the command's profile (None: no second process).
 
-    Yields whether the block's Experiments compile a simulation's stretches themselves (their
-    compiled_cycles). With leave_stretches, they do not on a first run: this run's cycles run in the
-    loop's Python, and a helper compiles the stretches after the block, beside the run (≈ 10 s, once),
-    so that the first run takes no longer than it did before them."""
-    from hilctl.jit import cache_is_cold
+    stretches: what the block does with a simulation's compiled stretches (hilctl.sim_cycles) where they
+    are not cached yet. "later" (`hilctl run`): its Experiments leave them out (the block yields False,
+    their compiled_cycles), so that its cycles run in the loop's Python, and a helper compiles them after
+    the block, beside the run (≈ 10 s, once): a first run takes no longer than it did before them. "here"
+    (a sweep, whose points all gain): its Experiments compile them, and it says so. None: its runs have
+    none (an identification's reference is no sine)."""
+    from hilctl.jit import cache_is_cold, stretches_cached
 
-    if not cache_is_cold():
+    sim = stretches is not None and lp is not None and lp.profile.plant.kind == "sim"
+    cold = cache_is_cold()
+    if not cold and (not sim or stretches_cached()):
         yield True
         return
-    console.print("[dim]First run after installing: compiling the control kernels and the dynamics "
-                  "(≈ 15 s, once).[/dim]")
     from hilctl.experiment import compile_beside, then_stretches
 
-    helper = compile_beside(lp) if lp is not None and _helps(lp) else None
-    leave = leave_stretches and lp is not None and lp.profile.plant.kind == "sim"
+    helper = None
+    if cold:
+        console.print("[dim]First run after installing: compiling the control kernels and the dynamics "
+                      "(≈ 15 s, once).[/dim]")
+        if lp is not None and _helps(lp):
+            helper = compile_beside(lp)
+    elif stretches == "here":  # the stretches alone are missing (a helper that did not finish them)
+        console.print("[dim]Compiling the simulation's compiled cycles (≈ 8 s, once).[/dim]")
+    leave = sim and stretches == "later"
     try:
         yield not leave
     except BaseException:
         leave = False
         raise
     finally:
-        if leave:
+        if leave and interrupt_state["seen"] is None:  # not after a Ctrl-C that a library swallowed
             then_stretches(helper or compile_beside(lp, stretches_only=True))
         elif helper is not None:
             helper.stdin.close()

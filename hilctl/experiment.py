@@ -169,6 +169,7 @@ def compile_helper() -> None:
     if not stretches_only:
         compile_without_observer(lp)
     told.join()  # the command's word, or its end (which ends this process)
+    os.nice(10)  # beside the command's run from here on: the run comes first
     Experiment(lp, lp.profile.controllers[0]).close()
 
 

@@ -206,7 +206,7 @@ class _WriterThread:
     def cycles(self, k: np.ndarray, t: np.ndarray, values: np.ndarray) -> None:
         for at in range(0, len(values), BLOCK):
             if self.log.lossless:  # as room_for_a_cycle: a simulation's stretches wait for the disk
-                while self._queue.qsize() >= MAX_QUEUED // BLOCK and self.log.failed is None:
+                while self._queue.qsize() >= max(1, MAX_QUEUED // BLOCK) and self.log.failed is None:
                     time.sleep(self._poll_s)
             self._queue.put((k[at:at + BLOCK], t[at:at + BLOCK], values[at:at + BLOCK]))
 

@@ -94,18 +94,21 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
         in_python = -1  # the cycle a compiled stretch stopped before, since it faults: told and logged here
         while (k := clock.k) < parts.n_cycles:
             if parts.stretches is not None and k != in_python:
-                ran, rows, faults_next = parts.stretches.run(k, parts.n_cycles)
-                if ran:
-                    cycle = written = k + ran - 1
-                    t = cycle * clock.dt
-                    tau = parts.stretches.tau.copy()
-                    ks = np.arange(k, k + ran)
-                    log.write_cycles(ks, ks * clock.dt, rows)
-                    done += ran
-                    if log.failed is not None:
-                        raise LogError(f"log writer failed: {log.failed}")
-                    if progress is not None and (last := cycle // progress_every * progress_every) >= k:
-                        progress(last)
+                # Held: a Ctrl-C landing in the compiled call must not leave its cycles counted (the
+                # statistics, the clock) but unlogged. A stretch is a few milliseconds.
+                with signals_held():
+                    ran, rows, faults_next = parts.stretches.run(k, parts.n_cycles)
+                    if ran:
+                        cycle = written = k + ran - 1
+                        t = cycle * clock.dt
+                        tau = parts.stretches.tau.copy()
+                        ks = np.arange(k, k + ran)
+                        log.write_cycles(ks, ks * clock.dt, rows)
+                        done += ran
+                if log.failed is not None:
+                    raise LogError(f"log writer failed: {log.failed}")
+                if ran and progress is not None and (last := cycle // progress_every * progress_every) >= k:
+                    progress(last)
                 if faults_next:
                     in_python = k + ran
                 continue
@@ -168,7 +171,7 @@ def run_loop(parts: LoopParts, progress: Callable[[int], None] | None = None,
             fill_row(ref, y, e, s, tau_c, 0.0)
             log.write_cycle(cycle, t, row)
             done += 1
-        log.event(t, "fault", reason, f"cycle {k}")
+        log.event(t, "fault", reason, f"cycle {max(cycle, 0)}")  # the cycle under way (the last of a stretch)
     finally:
         with signals_held():  # a second Ctrl-C must not cut the stop sequence short
             plant.stop()

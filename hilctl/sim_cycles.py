@@ -84,6 +84,8 @@ class CompiledCycles:
             return None
         if type(reference) is not trajectory.Sine or type(run_stats) is not stats.RunStats:
             return None
+        if type(shaper) is not safety.Shaper or type(supervisor) is not safety.Supervisor:
+            return None
         return cls(plant, observer, controller, reference, shaper, supervisor, run_stats, clock)
 
     def run(self, k: int, stop: int) -> tuple[int, np.ndarray, bool]:

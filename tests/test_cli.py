@@ -594,6 +594,14 @@ def test_a_first_run_says_it_compiles_before_it_does_and_its_helper_ends_once_th
                       timeout=300))
     assert "First run" not in again.out
     assert {path: path.stat().st_mtime_ns for path in cache.rglob("*.nbi")} == cached  # nothing compiled again
+    # A helper that did not finish (killed with the machine): the next run leaves the stretches to another.
+    for path in cache.rglob("sim_cycles.run_cycles-*"):
+        path.unlink()
+    third = ok(hilctl("run", "-p", "sim", "-c", controller, "--duration", "0.05", cwd=tmp_path, env=env,
+                      timeout=300))
+    assert "First run" not in third.out and "Compiling" not in third.out
+    wait_until(lambda: not compile_helpers(cache), 600, what="the second helper done with the stretches")
+    assert any(cache.rglob("sim_cycles.run_cycles-*.nbi"))
 
 
 def test_a_first_runs_compiling_helper_ends_when_the_command_is_killed(tmp_path):

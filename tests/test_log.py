@@ -332,6 +332,26 @@ def test_a_lossless_log_waits_for_the_writer_instead_of_dropping(tmp_path, monke
     assert np.array_equal(data.fields["tau_applied"][:, 0], np.arange(500.0))
 
 
+def test_a_lossless_log_takes_blocks_of_cycles_through_a_short_queue_too(tmp_path, monkeypatch):
+    """write_cycles (a simulation's compiled stretches) waits for room in blocks; with a queue shorter than
+    a block it once waited for room that could never come."""
+    import threading
+
+    monkeypatch.setattr("hilctl.log.MAX_QUEUED", 10)
+    path = tmp_path / "run.mcap"
+    log = RunLog(path, N_JOINTS, False, {}, lossless=True)
+    values = np.arange(3000.0)[:, None, None] * np.ones((len(log.fields), N_JOINTS))
+    writer = threading.Thread(target=lambda: [log.write_cycles(np.arange(k, k + 100), np.arange(k, k + 100) * DT,
+                                                               values[k:k + 100]) for k in range(0, 3000, 100)],
+                              daemon=True)
+    writer.start()
+    writer.join(60)
+    assert not writer.is_alive(), "write_cycles never returned"
+    log.close()
+    data = read_log(path)
+    assert data.k.tolist() == list(range(3000)) and data.complete and log.dropped == 0
+
+
 @pytest.mark.parametrize("truth", [False, True])
 def test_the_fixed_layout_is_the_protobuf_encoding(truth):
     """hilctl's hand-filled template gives the same bytes as the protobuf library (k ≠ 0, where proto3

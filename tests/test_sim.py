@@ -225,3 +225,44 @@ def test_only_a_run_whose_every_part_has_a_compiled_form_gets_compiled_stretches
 
     monkeypatch.setattr(rigidbody.SerialChain, "of", staticmethod(refuse))
     assert stretches() is None
+
+
+def test_a_ctrl_c_that_lands_in_a_compiled_stretch_leaves_every_cycle_it_counted_logged(tmp_path):
+    """The signal arrives once the stretch's cycles are counted (the statistics, the clock) and before
+    their rows are handed to the log: here, raised as the hand-over starts. Unheld, that stretch was
+    counted and never logged."""
+    import signal
+
+    from hilctl.sweep import MemoryLog
+
+    class Interrupted(MemoryLog):
+        calls = 0
+
+        def write_cycles(self, k, t, values):
+            Interrupted.calls += 1
+            if Interrupted.calls == 4:
+                signal.raise_signal(signal.SIGINT)
+            super().write_cycles(k, t, values)
+
+    exp = Experiment(load_profile("sim", [f"log.dir={tmp_path}", "duration_s=1"]), "e-e-nftsmc")
+    result = exp.run(log_type=Interrupted)
+    assert result.outcome.interrupted and 0 < result.outcome.cycles < 1000
+    assert exp.stats.count == result.outcome.cycles == result.log.cycles_written == exp.parts["clock"].k
+    assert result.log.events[-1]["detail"] == f"{result.outcome.cycles} cycles"
+
+
+def test_a_log_writer_that_dies_during_a_stretch_is_told_at_the_last_cycle_handed_to_it(tmp_path):
+    from hilctl.sweep import MemoryLog
+
+    class Dies(MemoryLog):
+        def write_cycles(self, k, t, values):
+            super().write_cycles(k, t, values)
+            if self.cycles_written > 250:
+                self.failed = OSError(28, "No space left on device")
+
+    exp = Experiment(load_profile("sim", [f"log.dir={tmp_path}", "duration_s=1"]), "e-e-nftsmc")
+    result = exp.run(log_type=Dies)
+    fault = next(e for e in result.log.events if e["kind"] == "fault")
+    assert "log writer failed" in result.outcome.reason and result.outcome.cycles == result.log.cycles_written
+    last = int(result.log.data().k[-1])
+    assert fault["detail"] == f"cycle {last}" and fault["t"] == last * exp.dt
