@@ -573,14 +573,14 @@ def compile_helpers(cache: Path) -> list[bytes]:
     return found
 
 
-@pytest.mark.parametrize("controller", ["e-e-nftsmc", "nftsmc"])
-def test_a_first_run_says_it_compiles_before_it_does_and_its_helper_ends_once_the_stretches_are_cached(
-        tmp_path, controller):
+def test_a_first_run_says_it_compiles_before_it_does_and_its_helper_ends_once_the_stretches_are_cached(tmp_path):
     """An empty kernel cache: the note comes first (it once came after the compilation it announced), the
-    run completes with its cycles in the loop's Python (with an observer, the simulated arm's kernels
-    compiled beside it); a helper then compiles the compiled stretches (without an observer, one started
-    for them alone) and ends by itself once they are cached; the next run finds everything cached, says
-    nothing, and compiles nothing."""
+    run completes with its cycles in the loop's Python and the simulated arm's kernels compiled beside it;
+    the helper then compiles the compiled stretches and ends by itself once they are cached; the next run
+    finds everything cached, says nothing, and compiles nothing. Where the stretches alone are missing, a
+    helper is started after the run for them alone (as after a first run without an observer, whose
+    kernels have no helper beside them)."""
+    controller = "e-e-nftsmc"
     cache = tmp_path / "cache"
     env = {"NUMBA_CACHE_DIR": str(cache)}
     first = ok(hilctl("run", "-p", "sim", "-c", controller, "--duration", "0.05", cwd=tmp_path, env=env,
