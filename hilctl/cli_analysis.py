@@ -236,7 +236,7 @@ def sweep(
         plan_ = plan_replay(spec, replay, max_points)
     else:
         # Planning builds each point's Experiment: the first compiles the kernels.
-        with compiled_on_two_cores(_first_point_profile(spec), stretches="here"):
+        with compiled_on_two_cores(_first_point_profile(spec), leave_stretches=True):
             plan_ = plan(spec, max_points)
     folder = open_folder(plan_, out, no_logs)
     todo = len(plan_.points) - len(folder.finished)

@@ -115,21 +115,20 @@ def interruptible(command):
 
 
 @contextmanager
-def compiled_on_two_cores(lp, stretches: str | None = None):
+def compiled_on_two_cores(lp, leave_stretches: bool = False):
     """Around a command's first Experiment: on the first run after an install it says it compiles; and
     where there are two cores for it, a simulation whose first strategy has an observer compiles every
     other kernel in a second process meanwhile (hilctl.experiment.compile_beside), which ends with the
     block. lp: the command's profile (None: no second process).
 
-    stretches: what the block does with a simulation's compiled stretches (hilctl.sim_cycles) where they
-    are not cached yet. "later" (`hilctl run`): its Experiments leave them out (the block yields False,
-    their compiled_cycles), so that its cycles run in the loop's Python, and a helper compiles them after
-    the block, beside the run (≈ 10 s, once): a first run takes no longer than it did before them. "here"
-    (a sweep, whose points all gain): its Experiments compile them, and it says so. None: its runs have
-    none (an identification's reference is no sine)."""
+    leave_stretches (`run`, `sweep`): where a simulation's compiled stretches (hilctl.sim_cycles) are not
+    cached yet, the block's Experiments leave them out (it yields False, their compiled_cycles), so that
+    their cycles run in the loop's Python, and a helper compiles them after the block, beside the run
+    (≈ 10 s, once): a first run takes no longer than it did before them. A sweep's points take them up
+    once they are cached. Without it (`identify`, whose reference is no sine) it yields True."""
     from hilctl.jit import cache_is_cold, stretches_cached
 
-    sim = stretches is not None and lp is not None and lp.profile.plant.kind == "sim"
+    sim = leave_stretches and lp is not None and lp.profile.plant.kind == "sim"
     cold = cache_is_cold()
     if not cold and (not sim or stretches_cached()):
         yield True
@@ -142,9 +141,7 @@ def compiled_on_two_cores(lp, stretches: str | None = None):
                       "(≈ 15 s, once).[/dim]")
         if lp is not None and _helps(lp):
             helper = compile_beside(lp)
-    elif stretches == "here":  # the stretches alone are missing (a helper that did not finish them)
-        console.print("[dim]Compiling the simulation's compiled cycles (≈ 8 s, once).[/dim]")
-    leave = sim and stretches == "later"
+    leave = sim
     try:
         yield not leave
     except BaseException:

@@ -83,7 +83,7 @@ def run(
     paced = address is not None and not no_pace
     experiments: list = []
     try:
-        with compiled_on_two_cores(lp, stretches="later") as compiled_cycles:
+        with compiled_on_two_cores(lp, leave_stretches=True) as compiled_cycles:
             for name in lp.profile.controllers:  # an emulated arm starts beside the first one's kernels only
                 experiments.append(Experiment(lp, name, emulate, interface, channel, paced,
                                               early_emulator=not experiments, compiled_cycles=compiled_cycles))

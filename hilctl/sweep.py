@@ -33,6 +33,7 @@ import numpy as np
 
 from hilctl.cycle_codec import CYCLE_FIELDS, TRUTH_FIELDS
 from hilctl.errors import HilctlError
+from hilctl.jit import stretches_cached
 from hilctl.log_format import EVENT_KINDS, TIMING_TOPIC
 from hilctl.log_reader import LogData
 from hilctl.loop import signals_held
@@ -167,7 +168,8 @@ def run_point(task: Task) -> PointResult:
     started, cpu = time.perf_counter(), time.process_time()
     lp = LoadedProfile(profile=Profile.model_validate(point.profile), source=Path(point.source),
                        overridden=point.labels)
-    exp = Experiment(lp, point.controller)
+    # The points before the stretches are cached run in the loop's Python: the same results to the last bit.
+    exp = Experiment(lp, point.controller, compiled_cycles=not task.cached_stretches_only or stretches_cached())
     _worker["running"] = True
     try:
         if task.log_path is None:
@@ -224,7 +226,11 @@ def run_sweep(sweep: Sweep, folder: Folder, no_logs: bool = False, backend: str 
     rows = dict(folder.finished)
     if not no_logs:
         (folder.path / LOGS).mkdir(exist_ok=True)
-    tasks = [Task(p, None if no_logs else str((folder.path / LOGS / f"{p.id}.mcap").resolve())) for p in todo]
+    # Local workers leave missing stretches to the first run's helper (hilctl.cli_app.compiled_on_two_cores)
+    # rather than each compile them at once.
+    from_cache = backend == "local" and not stretches_cached()
+    tasks = [Task(p, None if no_logs else str((folder.path / LOGS / f"{p.id}.mcap").resolve()), from_cache)
+             for p in todo]
     started = time.perf_counter()
     with open(folder.path / TABLE, "a", encoding="utf-8", newline="") as table, \
             open(folder.path / TIMING, "a", encoding="utf-8", newline="") as timing:

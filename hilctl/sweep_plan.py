@@ -162,7 +162,8 @@ def plan(spec: SweepSpec, max_points: int = MAX_POINTS) -> Sweep:
             if resolved.robot.urdf not in BUILTIN_MODELS:  # so that points/ID.yaml runs from anywhere
                 resolved.robot.urdf = str((lp.source.parent / resolved.robot.urdf).resolve())
             point_lp = LoadedProfile(profile=resolved, source=lp.source, overridden=lp.overridden)
-            exp = Experiment(point_lp, controller)  # the checks that need the robot (per-joint lengths, …)
+            # The checks that need the robot (per-joint lengths, …); it never runs: no compiled stretches.
+            exp = Experiment(point_lp, controller, compiled_cycles=False)
             joints = list(exp.robot.joint_names)
             draws |= dict.fromkeys(drawn_names(resolved.plant.uncertainty, len(joints)))
             for seed in seeds:
@@ -191,3 +192,6 @@ class Task:
 
     point: Point
     log_path: str | None  # None: metrics only, from the cycles in memory
+    # Compiled stretches only once they are in this machine's cache (a helper compiles them meanwhile),
+    # else the loop's Python; False: compiled where they are missing (a Dask worker on another machine).
+    cached_stretches_only: bool = False

@@ -517,3 +517,28 @@ def test_bad_report_options_on_a_sweep(base, tmp_path, args, expected):
     call = hilctl("report", base, *args, cwd=tmp_path)
     assert call.code == 2 and "Traceback" not in call.err
     assert expected in call.err and len(call.err.splitlines()) == 1, call.err
+
+
+def test_a_point_run_before_the_stretches_are_cached_gives_the_same_row(monkeypatch):
+    """A first sweep's local workers run their points in the loop's Python until the helper has cached the
+    compiled stretches, then in them: a point's results must not depend on which (rows are written with
+    repr, so equal means byte for byte in results.csv)."""
+    import hilctl.sweep as sweep_module
+    from hilctl.sweep_plan import Task
+
+    sweep = plan(SweepSpec(profile="sim", sets=["transient_s=0.1"], grid={}, seeds=[3], duration_s=0.3))
+    point = sweep.points[0]
+    built = []
+    real_init = Experiment.__init__
+
+    def recording(self, *args, **kwargs):
+        built.append(kwargs.get("compiled_cycles", True))
+        real_init(self, *args, **kwargs)
+
+    monkeypatch.setattr(Experiment, "__init__", recording)
+    stretched = sweep_module.run_point(Task(point, None, cached_stretches_only=True))
+    monkeypatch.setattr(sweep_module, "stretches_cached", lambda: False)
+    in_python = sweep_module.run_point(Task(point, None, cached_stretches_only=True))
+    assert built == [True, False]
+    assert stretched.outcome == in_python.outcome == "completed"
+    assert stretched.row(point, len(sweep.joints), sweep.draws) == in_python.row(point, len(sweep.joints), sweep.draws)
