@@ -272,7 +272,7 @@ class EkfEso(Observer):
 
 
 @kernel
-def _copy_into(dst, src):
+def copy_into(dst, src):
     """dst[:, :] = src, as a loop: a slice assignment from an array compiles Numba's shape-mismatch error
     message formatting with it, seconds of a first run's compilation."""
     for r in range(dst.shape[0]):
@@ -294,7 +294,7 @@ def ekf_eso_update(links, base_acc, x, P, tau, y, Q, r, dt, Ft, FP, Pm, Kt, L, p
     args = (links, base_acc, x[:n], x[n:2 * n], tau, acc, jac[0], jac[1], jac[2], mats, vecs, nn[0], b, nn[1], nn[2])
     for p in range(periods):
         if p:
-            _copy_into(P, Pm)
+            copy_into(P, Pm)
         derivatives.forward(*args)
         derivatives.backward(*args)
         derivatives.solve(*args)

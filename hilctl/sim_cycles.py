@@ -126,20 +126,19 @@ def run_cycles(k0, k1, t_plant, noise, noise_at, noisy, rows, tau,
     truth = np.empty((3, n))
     d_hat = np.empty(n)
     e = np.empty(n)
-    Xs = np.empty((n, 6, 6))
     zero = np.zeros(n)
     weightless = np.zeros(6)
-    saved_work, saved_x, saved_P = np.empty_like(work), np.empty_like(x), np.empty_like(P)
     state = x.reshape((3, n))
+    saved_work, saved_state, saved_P = np.empty_like(work), np.empty_like(state), np.empty_like(P)
     after = 0
     for k in range(k0, k1):
         t = k * dt
         row = rows[k - k0]
         t_before = t_plant
-        _copy(work, saved_work)
-        _copy(x, saved_x)
+        observers.copy_into(saved_work, work)
+        observers.copy_into(saved_state, state)
         if observer_kind == 3:
-            _copy(P, saved_P)
+            observers.copy_into(saved_P, P)
         if k:
             # plant.exchange(τ): τ held over the period, the measurement at its end
             t_plant = sim.rk4_periods(true_links, true_base, tau, substeps, t_plant, work, terms, constants,
@@ -178,14 +177,13 @@ def run_cycles(k0, k1, t_plant, noise, noise_at, noisy, rows, tau,
             refused = safety.shape_torque(out[3], y, state[1], shaping[0], shaping[1], shaping[2], shaping[3],
                                           max_step, prev, tau)
         if refused:  # put back; the loop runs this cycle itself
-            _copy(saved_work, work)
-            _copy(saved_x, x)
+            observers.copy_into(work, saved_work)
+            observers.copy_into(state, saved_state)
             if observer_kind == 3:
-                _copy(saved_P, P)
+                observers.copy_into(P, saved_P)
             return k - k0, after, t_before
         sim.sim_truth(true_links, true_base, nominal_links, nominal_base, t_plant, work, terms, constants, truth)
-        rigidbody.forward_kinematics(nominal_links, state[0], Xs)
-        rigidbody.rnea_at(nominal_links, weightless, Xs, zero, state[2], d_hat)
+        rigidbody.rnea(nominal_links, weightless, state[0], zero, state[2], d_hat)  # inertia_times' M0·â
         for j in range(n):
             row[0, j], row[1, j], row[2, j], row[3, j] = ref[0, j], ref[1, j], ref[2, j], y[j]
             row[4, j], row[5, j], row[6, j], row[7, j] = state[0, j], state[1, j], state[2, j], d_hat[j]
@@ -197,10 +195,3 @@ def run_cycles(k0, k1, t_plant, noise, noise_at, noisy, rows, tau,
         stats.accumulate(e, tau, is_after, sum_e2, max_e, sum_abs_e_after, sum_tau2, peak_tau)
     return k1 - k0, after, t_plant
 
-
-@kernel
-def _copy(src, dst):
-    """dst = src, flat, as a loop (a slice assignment compiles Numba's shape-error formatting)."""
-    a, b = src.reshape(-1), dst.reshape(-1)
-    for i in range(a.size):
-        b[i] = a[i]
