@@ -345,7 +345,9 @@ def ekf_predict(x, P, acc, j_q, j_v, Q, dt, Ft, FP, Pm):
     for i in range(2 * n, m):
         for j in range(m):
             FP[i, j] = P[i, j]
-    for i in range(m):
+    # P⁻'s a-rows are the mirror of its a-columns (FP's own, since F's a-rows are the identity's), and its
+    # a-block is P's.
+    for i in range(2 * n):
         for j in range(2 * n):
             Pm[i, j] = Q[i, j]
         for k in range(m):
@@ -354,6 +356,11 @@ def ekf_predict(x, P, acc, j_q, j_v, Q, dt, Ft, FP, Pm):
                 Pm[i, j] += f * Ft[k, j]
         for j in range(2 * n, m):
             Pm[i, j] = FP[i, j] + Q[i, j]
+    for i in range(2 * n, m):
+        for j in range(2 * n):
+            Pm[i, j] = Pm[j, i]
+        for j in range(2 * n, m):
+            Pm[i, j] = P[i, j] + Q[i, j]
 
 
 @kernel
@@ -368,17 +375,24 @@ def ekf_correct(x, P, y, r, FP, Pm, Kt, L):
             for k in range(j):
                 s -= L[i, k] * L[j, k]
             L[i, j] = np.sqrt(s) if i == j else s / L[j, j]
-    for c in range(m):
-        for i in range(n):  # forward: L·z = P⁻[:n, c]
-            s = Pm[i, c]
-            for k in range(i):
-                s -= L[i, k] * Kt[k, c]
-            Kt[i, c] = s / L[i, i]
-        for i in range(n - 1, -1, -1):  # back: Lᵀ·k = z
-            s = Kt[i, c]
-            for k in range(i + 1, n):
-                s -= L[k, i] * Kt[k, c]
-            Kt[i, c] = s / L[i, i]
+    # All m columns at once, a row of Kt at a time: updates along contiguous rows, rather than m
+    # substitutions one after another.
+    for i in range(n):  # forward: L·Z = P⁻[:n, :]
+        for c in range(m):
+            Kt[i, c] = Pm[i, c]
+        for k in range(i):
+            f = L[i, k]
+            for c in range(m):
+                Kt[i, c] -= f * Kt[k, c]
+        for c in range(m):
+            Kt[i, c] /= L[i, i]
+    for i in range(n - 1, -1, -1):  # back: Lᵀ·Kᵀ = Z
+        for k in range(i + 1, n):
+            f = L[k, i]
+            for c in range(m):
+                Kt[i, c] -= f * Kt[k, c]
+        for c in range(m):
+            Kt[i, c] /= L[i, i]
     innovation = y - x[:n]
     for k in range(n):
         for j in range(m):

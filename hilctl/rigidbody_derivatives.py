@@ -333,15 +333,20 @@ def _inverse_spd(M, out):
             for k in range(j):
                 s -= L[i, k] * L[j, k]
             L[i, j] = np.sqrt(s) if i == j else s / L[j, j]
-    z = np.empty(n)
-    for c in range(n):
-        for i in range(n):
-            s = 1.0 if i == c else 0.0
-            for k in range(i):
-                s -= L[i, k] * z[k]
-            z[i] = s / L[i, i]
-        for i in range(n - 1, -1, -1):
-            s = z[i]
-            for k in range(i + 1, n):
-                s -= L[k, i] * out[k, c]
-            out[i, c] = s / L[i, i]
+    # All n columns at once, a row at a time (updates along contiguous rows): L·Z = I, then Lᵀ·out = Z in place.
+    for i in range(n):
+        for c in range(n):
+            out[i, c] = 1.0 if i == c else 0.0
+        for k in range(i):
+            f = L[i, k]
+            for c in range(n):
+                out[i, c] -= f * out[k, c]
+        for c in range(n):
+            out[i, c] /= L[i, i]
+    for i in range(n - 1, -1, -1):
+        for k in range(i + 1, n):
+            f = L[k, i]
+            for c in range(n):
+                out[i, c] -= f * out[k, c]
+        for c in range(n):
+            out[i, c] /= L[i, i]
