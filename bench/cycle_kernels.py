@@ -24,17 +24,20 @@ from hilctl.sweep import MemoryLog
 
 
 @numba.njit
-def plant_step(calls, links, base, tau, work, terms, constants, noise, y):
+def plant_step(calls, links, base, tau, work, terms, constants, noise, y, memo):
+    """As in a run: the period's first stage finds the ground truth's evaluation of its instant in memo."""
     start = work.copy()
     for _ in range(calls):
         work[:] = start
-        sim.rk4_periods(links, base, tau, 1, 2.0, work, terms, constants, noise, y)
+        sim.rk4_periods(links, base, tau, 1, 2.0, work, terms, constants, noise, y, memo)
 
 
 @numba.njit
-def ground_truth(calls, true_links, true_base, nominal_links, nominal_base, work, terms, constants, truth):
+def ground_truth(calls, true_links, true_base, nominal_links, nominal_base, work, terms, constants, truth, memo):
+    """As in a run: a new instant each time (memo emptied), which the truth evaluates afresh."""
     for _ in range(calls):
-        sim.sim_truth(true_links, true_base, nominal_links, nominal_base, 2.0, work, terms, constants, truth)
+        memo[2][0] = np.nan
+        sim.sim_truth(true_links, true_base, nominal_links, nominal_base, 2.0, work, terms, constants, truth, memo)
 
 
 @numba.njit
@@ -84,6 +87,9 @@ def main() -> None:
     obs, plant, law = exp.parts["observer"], exp.plant, exp.parts["controller"]
     tc, nc = plant._true_chain, plant._nominal_chain
     tau, y = plant.tau.copy(), plant._y.copy()
+    memo = sim.stage_memo(6)
+    sim.sim_truth(tc.links, tc.base_acc, nc.links, nc.base_acc, 2.0, plant._work, plant._terms, plant._constants,
+                  np.zeros((3, 6)), memo)  # the instant plant_step starts from, as the truth leaves it
 
     def best(fn, *fn_args) -> float:
         fn(10, *fn_args)  # compiled now
@@ -96,10 +102,11 @@ def main() -> None:
 
     rows = np.vstack([np.sin(np.arange(6.0)), np.cos(np.arange(6.0)), np.zeros(6), obs.q, obs.qd, obs.a])
     costs = {
-        "plant step (RK4: 4 ABA, measurement)": best(plant_step, tc.links, tc.base_acc, tau, plant._work,
-                                                       plant._terms, plant._constants, np.zeros(6), y),
+        "plant step (RK4: 3 ABA and the first stage's torque passes, measurement)": best(
+            plant_step, tc.links, tc.base_acc, tau, plant._work, plant._terms, plant._constants, np.zeros(6), y,
+            memo),
         "ground truth (ABA + RNEA)": best(ground_truth, tc.links, tc.base_acc, nc.links, nc.base_acc, plant._work,
-                                          plant._terms, plant._constants, np.zeros((3, 6))),
+                                          plant._terms, plant._constants, np.zeros((3, 6)), memo),
         "EKF-ESO update": best(ekf_update, obs.chain.links, obs.chain.base_acc, obs.x, obs.P, tau, y, obs.Q, obs.r,
                                obs.dt, obs.Ft, *obs._work) - best(state_copy, obs.x, obs.P),
         "control law (NFTSMC + RNEA)": best(control_law, law.chain.links, law.chain.base_acc, rows, law._gains,
@@ -107,9 +114,9 @@ def main() -> None:
         "d_hat = M0·a_hat (RNEA)": best(inertia_times, nc.links, obs.q, obs.a, np.zeros(6)),
     }
     for name, us in costs.items():
-        print(f"{name:40s} {us:6.2f} µs")
-    print(f"{'sum':40s} {sum(costs.values()):6.2f} µs")
-    print(f"{'(one ABA alone)':40s} {best(one_aba, tc.links, tc.base_acc, plant.q, plant.v, tau, np.zeros(6)):6.2f} µs")
+        print(f"{name:72s} {us:6.2f} µs")
+    print(f"{'sum':72s} {sum(costs.values()):6.2f} µs")
+    print(f"{'(one ABA alone)':72s} {best(one_aba, tc.links, tc.base_acc, plant.q, plant.v, tau, np.zeros(6)):6.2f} µs")
 
 
 if __name__ == "__main__":

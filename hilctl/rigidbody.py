@@ -136,6 +136,18 @@ def forward_kinematics(links, q, Xs):
 
 
 @kernel
+def same_kinematics(links, other):
+    """Whether two chains have the same joint placements and axes (so the same transforms at any q)."""
+    if links.shape[0] != other.shape[0]:
+        return False
+    for i in range(links.shape[0]):
+        for c in range(INERTIA):
+            if links[i, c] != other[i, c]:
+                return False
+    return True
+
+
+@kernel
 def crm(v, m, out):
     """out = v × m (motion cross motion), (linear, angular)."""
     out[0] = v[4] * m[2] - v[5] * m[1] + v[1] * m[5] - v[2] * m[4]
@@ -286,24 +298,32 @@ def aba(links, base_acc, q, v, tau, qdd):
 
 
 # A link's row of the ABA's workspace: its velocity, bias acceleration c = v × S·q̇, articulated inertia,
-# bias force, U = IA·S, D, u; rows n and n + 1 are scratch (Ia − U·Uᵀ/D, Ia·X, pa, a 6-vector).
-W_VEL, W_BIAS, W_IA, W_PA, W_U, W_D, W_UU, W_ROW = 0, 6, 12, 48, 54, 60, 61, 64
+# bias force, U = IA·S, D, u, 1/D, (IA − U·Uᵀ/D)·c and the bias force v ×* I·v it starts from; rows n and
+# n + 1 are scratch (IA − U·Uᵀ/D, Ia·X, pa, a 6-vector).
+W_VEL, W_BIAS, W_IA, W_PA, W_U, W_D, W_UU, W_INV, W_IAC, W_PA0, W_ROW = 0, 6, 12, 48, 54, 60, 61, 62, 63, 69, 75
 
 
 @kernel
 def aba_workspace(n):
-    """Scratch for `aba_at` (n + 2, 64): allocated once by a caller that runs the ABA many times."""
+    """Scratch for `aba_at` (n + 2, W_ROW): allocated once by a caller that runs the ABA many times."""
     return np.empty((n + 2, W_ROW))
 
 
 @kernel
 def aba_at(links, base_acc, Xs, v, tau, qdd, ws):
-    """The ABA on transforms already computed (`forward_kinematics`). X = [[E, −E·p̂], [0, E]]: its
-    lower-left block is zero, which the products below skip (X·x: rows 0–2 need all six columns, rows
-    3–5 only columns 3–5)."""
+    """The ABA on transforms already computed (`forward_kinematics`): its passes that depend on (q, q̇)
+    alone (`aba_articulate`), then those that depend on τ (`aba_torque`)."""
+    aba_articulate(links, Xs, v, ws)
+    aba_torque(links, base_acc, Xs, tau, qdd, ws)
+
+
+@kernel
+def aba_articulate(links, Xs, v, ws):
+    """The ABA's velocities, bias terms and articulated inertias, into ws: what a second torque at the same
+    (q, q̇) does not change. X = [[E, −E·p̂], [0, E]]: its lower-left block is zero, which the products below
+    skip (X·x: rows 0–2 need all six columns, rows 3–5 only columns 3–5)."""
     n = links.shape[0]
     Ia = ws[n, 0:36]
-    pa = ws[n, 36:42]
     h = ws[n, 42:48]
     tmp = ws[n, 48:54]
     T = ws[n + 1, 0:36]
@@ -328,7 +348,7 @@ def aba_at(links, base_acc, Xs, v, tau, qdd, ws):
                 w[W_IA + 6 * r + c] = inertia
                 s += inertia * w[W_VEL + c]
             h[r] = s
-        crf(w[W_VEL:W_VEL + 6], h, w[W_PA:W_PA + 6])
+        crf(w[W_VEL:W_VEL + 6], h, w[W_PA0:W_PA0 + 6])
     for i in range(n - 1, -1, -1):
         row, w = links[i], ws[i]
         ux, uy, uz = row[AXIS], row[AXIS + 1], row[AXIS + 2]
@@ -336,10 +356,9 @@ def aba_at(links, base_acc, Xs, v, tau, qdd, ws):
             w[W_U + r] = w[W_IA + 6 * r + 3] * ux + w[W_IA + 6 * r + 4] * uy + w[W_IA + 6 * r + 5] * uz
         d = ux * w[W_U + 3] + uy * w[W_U + 4] + uz * w[W_U + 5] + row[ARMATURE]
         w[W_D] = d
-        w[W_UU] = tau[i] - (ux * w[W_PA + 3] + uy * w[W_PA + 4] + uz * w[W_PA + 5])
         if i > 0:
             inv = 1.0 / d
-            ui = w[W_UU]
+            w[W_INV] = inv
             for r in range(6):
                 for c in range(6):
                     Ia[6 * r + c] = w[W_IA + 6 * r + c] - w[W_U + r] * w[W_U + c] * inv
@@ -347,7 +366,7 @@ def aba_at(links, base_acc, Xs, v, tau, qdd, ws):
                 s = 0.0
                 for c in range(6):
                     s += Ia[6 * r + c] * w[W_BIAS + c]
-                pa[r] = w[W_PA + r] + s + w[W_U + r] * ui * inv
+                w[W_IAC + r] = s
             X, up = Xs[i], ws[i - 1]
             # T = Ia·X (X[k, c] = 0 for k ≥ 3, c < 3), then the upper triangle of Xᵀ·T, mirrored.
             for r in range(6):
@@ -364,6 +383,29 @@ def aba_at(links, base_acc, Xs, v, tau, qdd, ws):
                     up[W_IA + 6 * r + c] += s
                     if c != r:
                         up[W_IA + 6 * c + r] += s
+
+
+@kernel
+def aba_torque(links, base_acc, Xs, tau, qdd, ws):
+    """The rest of the ABA, on `aba_articulate`'s ws: the bias forces under τ, then q̈."""
+    n = links.shape[0]
+    pa = ws[n, 36:42]
+    h = ws[n, 42:48]
+    tmp = ws[n, 48:54]
+    for i in range(n):
+        w = ws[i]
+        for r in range(6):
+            w[W_PA + r] = w[W_PA0 + r]
+    for i in range(n - 1, -1, -1):
+        row, w = links[i], ws[i]
+        w[W_UU] = tau[i] - (row[AXIS] * w[W_PA + 3] + row[AXIS + 1] * w[W_PA + 4] + row[AXIS + 2] * w[W_PA + 5])
+        if i > 0:
+            inv = w[W_INV]
+            ui = w[W_UU]
+            for r in range(6):
+                pa[r] = w[W_PA + r] + w[W_IAC + r] + w[W_U + r] * ui * inv
+            X, up = Xs[i], ws[i - 1]
+            for r in range(6):
                 s = 0.0
                 for k in range(3 if r < 3 else 6):
                     s += X[k, r] * pa[k]

@@ -56,7 +56,7 @@ class CompiledCycles:
         t, s, v = reference, shaper, supervisor
         self._args = (
             dt, tc.links, tc.base_acc, nc.links, nc.base_acc, plant.substeps, plant._work, plant._terms,
-            plant._constants, float(plant.quantization), plant._y,
+            plant._constants, plant._memo, float(plant.quantization), plant._y,
             observer_kind, chain.links, chain.base_acc, observer.x, *matrices, observer_params,
             getattr(observer, "gain", np.zeros(3)),
             law, controller.chain.links, controller.chain.base_acc, gains,
@@ -113,7 +113,7 @@ class CompiledCycles:
 @kernel
 def run_cycles(k0, k1, t_plant, noise, noise_at, noisy, rows, tau,
                dt, true_links, true_base, nominal_links, nominal_base, substeps, work, terms, constants,
-               quantization, y,
+               memo, quantization, y,
                observer_kind, observer_links, observer_base, x, P, Q, Ft, FP, Pm, Kt, L, observer_params, gain,
                law, law_links, law_base, gains, sine, shaping, max_step, prev, limits, max_error,
                transient, sum_e2, max_e, sum_abs_e_after, sum_tau2, peak_tau):
@@ -142,7 +142,7 @@ def run_cycles(k0, k1, t_plant, noise, noise_at, noisy, rows, tau,
         if k:
             # plant.exchange(τ): τ held over the period, the measurement at its end
             t_plant = sim.rk4_periods(true_links, true_base, tau, substeps, t_plant, work, terms, constants,
-                                      noise[noise_at], y)
+                                      noise[noise_at], y, memo)
             if noisy:
                 noise_at += 1
             if quantization > 0:
@@ -182,7 +182,8 @@ def run_cycles(k0, k1, t_plant, noise, noise_at, noisy, rows, tau,
             if observer_kind == 3:
                 observers.copy_into(P, saved_P)
             return k - k0, after, t_before
-        sim.sim_truth(true_links, true_base, nominal_links, nominal_base, t_plant, work, terms, constants, truth)
+        sim.sim_truth(true_links, true_base, nominal_links, nominal_base, t_plant, work, terms, constants, truth,
+                      memo)
         rigidbody.rnea(nominal_links, weightless, state[0], zero, state[2], d_hat)  # inertia_times' M0·â
         for j in range(n):
             row[0, j], row[1, j], row[2, j], row[3, j] = ref[0, j], ref[1, j], ref[2, j], y[j]

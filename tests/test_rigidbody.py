@@ -72,6 +72,34 @@ def test_aba_derivatives_equal_pinocchios(model):
         close(minv, data.Minv)
 
 
+@pytest.mark.parametrize("model", ARMS)
+def test_the_abas_torque_passes_on_one_articulation_give_each_torque_the_whole_abas_result(model):
+    """aba_articulate once at (q, q̇), then aba_torque under two torques: each q̈ bit for bit what the
+    whole ABA gives for that torque (the simulated arm evaluates a period's first instant so twice)."""
+    chain = rb.SerialChain.of(model)
+    n = model.nv
+    for q, v, _, tau in states(model, seed=2):
+        Xs, ws = np.zeros((n, 6, 6)), rb.aba_workspace(n)
+        rb.forward_kinematics(chain.links, q, Xs)
+        rb.aba_articulate(chain.links, Xs, v, ws)
+        for torque in (tau, -0.5 * tau):
+            split, whole = np.zeros(n), np.zeros(n)
+            rb.aba_torque(chain.links, chain.base_acc, Xs, torque, split, ws)
+            rb.aba(chain.links, chain.base_acc, q, v, torque, whole)
+            assert np.array_equal(split, whole)
+
+
+def test_same_kinematics_tells_a_mass_change_from_a_placement_change():
+    model = load_urdf(urdf_path("ur5"))
+    robot = build_robot(model, urdf_path("ur5"), armature=np.full(model.nv, 0.1), mass_scale=1.3, inertia_scale=0.8)
+    nominal, true = rb.SerialChain.of(robot.nominal).links, rb.SerialChain.of(robot.true).links
+    assert not np.array_equal(nominal, true) and rb.same_kinematics(nominal, true)
+    moved = nominal.copy()
+    moved[2, rb.P0] += 1e-12
+    assert not rb.same_kinematics(nominal, moved)
+    assert not rb.same_kinematics(nominal, nominal[:-1])
+
+
 def test_a_zero_velocity_derivative_is_zero_and_the_q_derivative_matches_a_finite_difference():
     """A check that does not lean on Pinocchio's derivatives: central differences of Pinocchio's ABA."""
     model = load_urdf(urdf_path("ur5"))

@@ -111,6 +111,35 @@ def test_the_disturbance_torque_from_rnea_equals_the_mass_matrix_product(tmp_pat
         np.testing.assert_allclose(dyn.inertia_times(q, a), M @ a, rtol=1e-10, atol=1e-12)
 
 
+def test_the_ground_truths_evaluation_kept_for_the_next_period_changes_no_value(tmp_path):
+    """The truth leaves its evaluation of the instant in the arm's memo, and the next period's first stage
+    takes it up (hilctl.plants.sim.stage0). An arm whose truth is read every period must step exactly
+    like one whose truth is never read, and each truth must be what a fresh evaluation gives; a state
+    changed at the same instant must not take up the evaluation of the state before."""
+    from hilctl.plants import sim
+
+    def arm():
+        return Experiment(load_profile("sim", [f"log.dir={tmp_path}"]), "e-e-nftsmc").plant
+
+    read, unread = arm(), arm()
+    read.start(), unread.start()
+    rng = np.random.default_rng(5)
+    tc, nc = read._true_chain, read._nominal_chain
+    for k in range(300):
+        tau = rng.normal(0.0, 10.0, 6)
+        truth = read.truth().copy()
+        fresh = np.zeros((3, 6))
+        sim.sim_truth(tc.links, tc.base_acc, nc.links, nc.base_acc, read.t, read._work.copy(), read._terms,
+                      read._constants, fresh, sim.stage_memo(6))
+        assert np.array_equal(truth, fresh)
+        if k == 150:  # the same instant, another state
+            for plant in (read, unread):
+                plant.q[:] += 1e-3
+                plant.v[:] *= 0.5
+        assert np.array_equal(read.exchange(tau), unread.exchange(tau))
+        assert np.array_equal(read.x, unread.x) and read.t == unread.t
+
+
 STRATEGIES = ("nftsmc", "e-nftsmc", "e-e-nftsmc", "ctc-pd")
 
 

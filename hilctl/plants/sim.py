@@ -84,6 +84,7 @@ class SimPlant:
                     raise
                 self.dynamics = f"pinocchio ({exc})"
         self._zero_noise = np.zeros(n)
+        self._memo = stage_memo(n)
         # Compile (or load) the integrator's kernels now, on a scratch copy: not in the first period of
         # an emulated arm that must answer a preflight, nor inside a run's first cycle.
         scratch = self._work.copy()
@@ -92,9 +93,9 @@ class SimPlant:
         if self.compiled:
             tc, nc = self._true_chain, self._nominal_chain
             rk4_periods(tc.links, tc.base_acc, scratch[2].copy(), 1, 0.0, scratch, self._terms, self._constants,
-                        self._zero_noise, np.zeros(n))
+                        self._zero_noise, np.zeros(n), stage_memo(n))
             sim_truth(tc.links, tc.base_acc, nc.links, nc.base_acc, 0.0, scratch, self._terms, self._constants,
-                      np.zeros((3, n)))
+                      np.zeros((3, n)), stage_memo(n))
 
     def friction(self, v: np.ndarray) -> np.ndarray:
         # tanh instead of sign keeps the ODE smooth enough for a fixed-step integrator.
@@ -136,6 +137,7 @@ class SimPlant:
         return self._quantize()
 
     def start(self) -> np.ndarray:
+        self._memo[2][0] = np.nan  # a fresh run computes its first instant afresh
         return self.measure()
 
     @property
@@ -148,7 +150,7 @@ class SimPlant:
         if self.compiled:
             chain = self._true_chain
             self.t = rk4_periods(chain.links, chain.base_acc, tau, self.substeps, self.t, self._work, self._terms,
-                                 self._constants, self._next_noise(), self._y)
+                                 self._constants, self._next_noise(), self._y, self._memo)
             if self.quantization > 0:
                 return self._quantize()
             return self._y.copy()
@@ -163,7 +165,7 @@ class SimPlant:
         if self.compiled:
             tc, nc = self._true_chain, self._nominal_chain
             sim_truth(tc.links, tc.base_acc, nc.links, nc.base_acc, self.t, self._work, self._terms,
-                      self._constants, self._truth)
+                      self._constants, self._truth, self._memo)
             return self._truth
         q, v, tau = self._stage_inputs(0, self._stages[3])
         qdd = pin.aba(self.model, self.data, q, v, tau)
@@ -198,10 +200,53 @@ def rk4_stage(stage, previous, t, work, terms, constants):
         else:  # the stage's position moves with the previous stage's velocity
             v_prev = v + 0.5 * h * work[stage + 1, j]
             qs, vs = q + c * v_prev, v + c * work[stage + 2, j]
-        d = scale * (terms[2, j] * np.sin(terms[3, j] * ts + terms[6, j]) + terms[4, j] * np.exp(-decay * ts)
-                     + terms[5, j])
-        f = terms[0, j] * vs + terms[1, j] * np.tanh(vs / coulomb_velocity)
+        d, f = _forces(j, ts, vs, terms, constants)
         work[7, j], work[8, j], work[9, j] = qs, vs, work[2, j] + d - f
+
+
+@kernel
+def _forces(j, ts, vs, terms, constants):
+    """Joint j's disturbance d(ts) and friction at velocity vs."""
+    coulomb_velocity, decay, scale = constants[1], constants[2], constants[3]
+    d = scale * (terms[2, j] * np.sin(terms[3, j] * ts + terms[6, j]) + terms[4, j] * np.exp(-decay * ts)
+                 + terms[5, j])
+    f = terms[0, j] * vs + terms[1, j] * np.tanh(vs / coulomb_velocity)
+    return d, f
+
+
+def stage_memo(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What `stage0` keeps of its last evaluation (transforms, the ABA's articulated inertias, and t, q,
+    q̇, d, friction), to evaluate the same instant under another τ for little more than the ABA's torque
+    passes. Keyed by (t, q, q̇) bit for bit, so never stale; empty (NaN key) to begin with."""
+    return np.empty((n, 6, 6)), np.empty((n + 2, rigidbody.W_ROW)), np.full(1 + 4 * n, np.nan)
+
+
+@kernel
+def stage0(links, base_acc, t, work, terms, constants, acc, memo):
+    """RK4's stage 0 into work's input rows and acc: the arm's acceleration at (t, q, q̇) under the τ held.
+    The ground truth takes it at a period's end, and the next period's first stage at the same instant
+    under the next τ: the second finds the first's transforms, articulated inertias and forces in `memo`
+    and runs only the ABA's torque passes, on the same values, so with the same result to the bit."""
+    Xs, ws, key = memo
+    n = work.shape[1]
+    same = key[0] == t
+    for j in range(n):
+        if key[1 + j] != work[0, j] or key[1 + n + j] != work[1, j]:
+            same = False
+    if same:
+        for j in range(n):
+            d, f = key[1 + 2 * n + j], key[1 + 3 * n + j]
+            work[7, j], work[8, j], work[9, j] = work[0, j], work[1, j], work[2, j] + d - f
+    else:
+        key[0] = t
+        for j in range(n):
+            q, v = work[0, j], work[1, j]
+            d, f = _forces(j, t, v, terms, constants)
+            key[1 + j], key[1 + n + j], key[1 + 2 * n + j], key[1 + 3 * n + j] = q, v, d, f
+            work[7, j], work[8, j], work[9, j] = q, v, work[2, j] + d - f
+        rigidbody.forward_kinematics(links, work[7], Xs)
+        rigidbody.aba_articulate(links, Xs, work[8], ws)
+    rigidbody.aba_torque(links, base_acc, Xs, work[9], acc, ws)
 
 
 @kernel
@@ -220,7 +265,7 @@ def rk4_finish(last, work, constants):
 
 
 @kernel
-def rk4_periods(links, base_acc, tau, steps, t, work, terms, constants, noise, y):
+def rk4_periods(links, base_acc, tau, steps, t, work, terms, constants, noise, y, memo):
     """τ held (into work's τ row), `steps` RK4 steps of the arm (hilctl.rigidbody's ABA at each stage,
     the same stage arithmetic as the Pinocchio path), then the measurement y = q + noise; returns the
     time after them."""
@@ -232,7 +277,8 @@ def rk4_periods(links, base_acc, tau, steps, t, work, terms, constants, noise, y
     Xs = np.empty((n, 6, 6))
     ws = rigidbody.aba_workspace(n)
     for _ in range(steps):
-        for stage in range(4):
+        stage0(links, base_acc, t, work, terms, constants, acc, memo)
+        for stage in range(1, 4):
             rk4_stage(stage, acc, t, work, terms, constants)
             rigidbody.forward_kinematics(links, work[7], Xs)
             rigidbody.aba_at(links, base_acc, Xs, work[8], work[9], acc, ws)
@@ -244,18 +290,18 @@ def rk4_periods(links, base_acc, tau, steps, t, work, terms, constants, noise, y
 
 
 @kernel
-def sim_truth(links, base_acc, nominal_links, nominal_base_acc, t, work, terms, constants, truth):
-    """Rows (q, q̇, d): d = RNEA0(q, q̇, q̈) − τ with q̈ the true arm's acceleration now, under the τ held."""
+def sim_truth(links, base_acc, nominal_links, nominal_base_acc, t, work, terms, constants, truth, memo):
+    """Rows (q, q̇, d): d = RNEA0(q, q̇, q̈) − τ with q̈ the true arm's acceleration now, under the τ held
+    (`stage0`, which leaves its evaluation in `memo` for the next period's first stage)."""
     n = work.shape[1]
     acc = np.empty(n)
-    Xs = np.empty((n, 6, 6))
-    for stage in range(1):  # stage 0, as a run-time integer: a literal 0 would compile rk4_stage once more
-        rk4_stage(stage, acc, t, work, terms, constants)
-    rigidbody.forward_kinematics(links, work[7], Xs)
-    rigidbody.aba_at(links, base_acc, Xs, work[8], work[9], acc, rigidbody.aba_workspace(n))
+    stage0(links, base_acc, t, work, terms, constants, acc, memo)
     for j in range(n):
         truth[0, j], truth[1, j] = work[0, j], work[1, j]
-    rigidbody.forward_kinematics(nominal_links, work[0], Xs)
+    Xs = memo[0]  # the true arm's transforms at q: the nominal model's too, where the two differ in mass alone
+    if not rigidbody.same_kinematics(links, nominal_links):
+        Xs = np.empty((n, 6, 6))
+        rigidbody.forward_kinematics(nominal_links, work[0], Xs)
     rigidbody.rnea_at(nominal_links, nominal_base_acc, Xs, work[1], acc, truth[2])
-    for j in range(work.shape[1]):
+    for j in range(n):
         truth[2, j] -= work[2, j]
