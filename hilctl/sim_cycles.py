@@ -128,6 +128,8 @@ def run_cycles(k0, k1, t_plant, noise, noise_at, noisy, rows, tau,
     e = np.empty(n)
     zero = np.zeros(n)
     weightless = np.zeros(6)
+    Xs = np.empty((n, 6, 6))  # the law's transforms at q̂, d̂'s too where the two models share their kinematics
+    law_kinematics = rigidbody.same_kinematics(law_links, nominal_links)
     state = x.reshape((3, n))
     saved_work, saved_state, saved_P = np.empty_like(work), np.empty_like(state), np.empty_like(P)
     after = 0
@@ -163,15 +165,15 @@ def run_cycles(k0, k1, t_plant, noise, noise_at, noisy, rows, tau,
                 observers.ekf_eso_update(observer_links, observer_base, x, P, work[2], y, Q, observer_params[0], dt,
                                          Ft, FP, Pm, Kt, L, 1)
         trajectory.sample_sine(t, sine[0], sine[1], sine[2], sine[3], ref)
-        if law == 0:
-            controllers.nftsmc_torque(law_links, law_base, ref[0], ref[1], ref[2], state[0], state[1], state[2],
-                                      gains, out)
+        if law == 0:  # nftsmc_torque, with its transforms kept for d̂
+            controllers.nftsmc_command(ref[0], ref[1], ref[2], state[0], state[1], state[2], gains, out)
         else:
             for j in range(n):
                 out[0, j] = ref[0, j] - state[0, j]
                 out[1, j] = 0.0
                 out[2, j] = ref[2, j] + gains[j] * out[0, j] + gains[n + j] * (ref[1, j] - state[1, j]) - state[2, j]
-            rigidbody.rnea(law_links, law_base, state[0], state[1], out[2], out[3])
+        rigidbody.forward_kinematics(law_links, state[0], Xs)
+        rigidbody.rnea_at(law_links, law_base, Xs, state[1], out[2], out[3])
         refused = safety.first_violation(y, state[1], out[0], limits[0], limits[1], limits[2], max_error) >= 0
         if not refused:
             refused = safety.shape_torque(out[3], y, state[1], shaping[0], shaping[1], shaping[2], shaping[3],
@@ -184,7 +186,9 @@ def run_cycles(k0, k1, t_plant, noise, noise_at, noisy, rows, tau,
             return k - k0, after, t_before
         sim.sim_truth(true_links, true_base, nominal_links, nominal_base, t_plant, work, terms, constants, truth,
                       memo)
-        rigidbody.rnea(nominal_links, weightless, state[0], zero, state[2], d_hat)  # inertia_times' M0·â
+        if not law_kinematics:
+            rigidbody.forward_kinematics(nominal_links, state[0], Xs)
+        rigidbody.rnea_at(nominal_links, weightless, Xs, zero, state[2], d_hat)  # inertia_times' M0·â
         for j in range(n):
             row[0, j], row[1, j], row[2, j], row[3, j] = ref[0, j], ref[1, j], ref[2, j], y[j]
             row[4, j], row[5, j], row[6, j], row[7, j] = state[0, j], state[1, j], state[2, j], d_hat[j]
