@@ -333,27 +333,33 @@ def ekf_predict(x, P, acc, j_q, j_v, Q, dt, Ft, FP, Pm):
             Ft[n + j, i] = dt * d + h * j_v[i, j]
             Ft[j, n + i] = dt * j_q[i, j]
             Ft[n + j, n + i] = d + dt * j_v[i, j]
-    # P⁻ = F P Fᵀ + Q, as FP = F·P, then P⁻ = FP·Fᵀ + Q; F's last n rows are those of the identity.
+    # P⁻ = F P Fᵀ + Q, as FP = F·P, then P⁻ = FP·Fᵀ + Q. F's a-columns hold one entry a row (½dt² or dt,
+    # k = 2n + i mod n below), its a-rows are the identity's: the products skip what is zero in F.
     for i in range(2 * n):
         for j in range(m):
             FP[i, j] = 0.0
-        for k in range(m):
+        for k in range(2 * n):
             f = Ft[k, i]
-            if f != 0.0:
-                for j in range(m):
-                    FP[i, j] += f * P[k, j]
+            for j in range(m):
+                FP[i, j] += f * P[k, j]
+        k = 2 * n + i % n
+        f = Ft[k, i]
+        for j in range(m):
+            FP[i, j] += f * P[k, j]
     for i in range(2 * n, m):
         for j in range(m):
             FP[i, j] = P[i, j]
-    # P⁻'s a-rows are the mirror of its a-columns (FP's own, since F's a-rows are the identity's), and its
-    # a-block is P's.
+    # P⁻'s a-rows are the mirror of its a-columns (FP's own), and its a-block is P's.
     for i in range(2 * n):
         for j in range(2 * n):
             Pm[i, j] = Q[i, j]
-        for k in range(m):
+        for k in range(2 * n):
             f = FP[i, k]
             for j in range(2 * n):
                 Pm[i, j] += f * Ft[k, j]
+        for j in range(2 * n):
+            k = 2 * n + j % n
+            Pm[i, j] += FP[i, k] * Ft[k, j]
         for j in range(2 * n, m):
             Pm[i, j] = FP[i, j] + Q[i, j]
     for i in range(2 * n, m):

@@ -26,7 +26,7 @@ from hilctl.plants import sim
 OBSERVERS = {observers.FiniteDifference: 0, observers.HanESO: 1, observers.KfEso: 2, observers.EkfEso: 3}
 LAWS = {controllers.Nftsmc: 0, controllers.ComputedTorquePD: 1}
 FIELDS = CYCLE_FIELDS + TRUTH_FIELDS  # a row's layout as run_cycles writes it
-STRETCH = 100  # cycles a call at most: the loop's progress, Ctrl-C and log checks come between calls
+STRETCH = 250  # cycles a call at most (≈ 5 ms): the loop's progress, Ctrl-C and log checks come between calls
 
 
 class CompiledCycles:
