@@ -269,13 +269,13 @@ def test_a_ctrl_c_that_lands_in_a_compiled_stretch_leaves_every_cycle_it_counted
 
         def write_cycles(self, k, t, values):
             Interrupted.calls += 1
-            if Interrupted.calls == 4:
+            if Interrupted.calls == 2:
                 signal.raise_signal(signal.SIGINT)
             super().write_cycles(k, t, values)
 
-    exp = Experiment(load_profile("sim", [f"log.dir={tmp_path}", "duration_s=1"]), "e-e-nftsmc")
+    exp = Experiment(load_profile("sim", [f"log.dir={tmp_path}", "duration_s=3"]), "e-e-nftsmc")
     result = exp.run(log_type=Interrupted)
-    assert result.outcome.interrupted and 0 < result.outcome.cycles < 1000
+    assert result.outcome.interrupted and 0 < result.outcome.cycles < 3000
     assert exp.stats.count == result.outcome.cycles == result.log.cycles_written == exp.parts["clock"].k
     assert result.log.events[-1]["detail"] == f"{result.outcome.cycles} cycles"
 
