@@ -217,7 +217,7 @@ def sweep(
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from hilctl.sweep import default_workers, run_sweep
+    from hilctl.sweep import default_workers, run_sweep, start_local_workers, stop_local_workers
     from hilctl.sweep_folder import open_folder
     from hilctl.sweep_plan import estimate_s, plan
     from hilctl.sweep_report import summarise, summary_view
@@ -228,53 +228,60 @@ def sweep(
         raise HilctlError("--address needs --backend dask")
     spec = spec_from(sweep_file, profile, set_ or [], grid or [], random_ or [], samples, sample_seed, seeds,
                      controller, duration)
-    if replay is not None:
-        from hilctl.replay_sweep import plan_replay
+    # Local workers start now: their start-up (a second or so each) overlaps the planning.
+    pool = None if replay is not None or backend != "local" else start_local_workers(
+        workers or default_workers(), spec.profile, spec.sets)
+    try:
+        if replay is not None:
+            from hilctl.replay_sweep import plan_replay
 
-        if profile is not None:
-            raise HilctlError("--replay takes the recording's own profile: drop --profile")
-        plan_ = plan_replay(spec, replay, max_points)
-    else:
-        # Planning builds each point's Experiment: the first compiles the kernels.
-        with compiled_on_two_cores(_first_point_profile(spec), leave_stretches=True):
-            plan_ = plan(spec, max_points)
-    folder = open_folder(plan_, out, no_logs)
-    todo = len(plan_.points) - len(folder.finished)
-    n_workers = min(workers or default_workers(), todo)
-    where = f"Dask scheduler at {plain(address)}" if address else f"{backend} backend, {n_workers} workers"
-    eta = estimate_s(plan_, todo, n_workers)
-    console.print(f"sweep [bold]{shown(folder.path)}[/bold]: {len(plan_.points)} points"
-                  + (f", {len(folder.finished)} already finished" if folder.finished else "")
-                  + (f"; {where}; about {_duration_text(eta)} on an idle machine" if todo
-                     else ": nothing left to run"), highlight=False, soft_wrap=True)
-    signal.signal(signal.SIGTERM, terminate)
-    checkpoint()
-    if todo == 0:
+            if profile is not None:
+                raise HilctlError("--replay takes the recording's own profile: drop --profile")
+            plan_ = plan_replay(spec, replay, max_points)
+        else:
+            # Planning builds each point's Experiment: the first compiles the kernels.
+            with compiled_on_two_cores(_first_point_profile(spec), leave_stretches=True):
+                plan_ = plan(spec, max_points)
+        folder = open_folder(plan_, out, no_logs)
+        todo = len(plan_.points) - len(folder.finished)
+        n_workers = min(workers or default_workers(), todo)
+        where = f"Dask scheduler at {plain(address)}" if address else f"{backend} backend, {n_workers} workers"
+        eta = estimate_s(plan_, todo, n_workers)
+        console.print(f"sweep [bold]{shown(folder.path)}[/bold]: {len(plan_.points)} points"
+                      + (f", {len(folder.finished)} already finished" if folder.finished else "")
+                      + (f"; {where}; about {_duration_text(eta)} on an idle machine" if todo
+                         else ": nothing left to run"), highlight=False, soft_wrap=True)
+        signal.signal(signal.SIGTERM, terminate)
+        checkpoint()
+        if todo == 0:
+            console.print(summary_view(summarise(folder.path)))
+            return
+        columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.fields[rate]}"), TimeElapsedColumn())
+        with Progress(*columns, console=console) as bar:
+            task = bar.add_task(f"sweep {plan_.id}", total=todo, rate="")
+            started, simulated = time.perf_counter(), [0.0]
+
+            def done(point, result) -> None:
+                simulated[0] += result.simulated_s
+                bar.update(task, advance=1, rate=f"{simulated[0] / (time.perf_counter() - started):.1f} sim s/s")
+
+            try:
+                outcome = run_sweep(plan_, folder, no_logs, backend, workers, address, done, pool)
+            except KeyboardInterrupt:
+                bar.stop()
+                err_console.print(f"hilctl: sweep interrupted; the points finished are kept in {plain(folder.path)}: "
+                                  "run the same command again to resume", markup=False, highlight=False, soft_wrap=True)
+                interrupt_state["seen"], interrupt_state["said"] = None, True
+                raise typer.Exit(130) from None
+        console.print(f"{outcome.ran} points run ({outcome.faulted} stopped by a fault), {outcome.simulated_s:.1f} "
+                      f"simulated s in {outcome.wall_s:.1f} s wall; "
+                      f"table: [bold]{shown(folder.path / 'results.csv')}[/bold]",
+                      highlight=False, soft_wrap=True)
         console.print(summary_view(summarise(folder.path)))
-        return
-    columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TextColumn("{task.fields[rate]}"), TimeElapsedColumn())
-    with Progress(*columns, console=console) as bar:
-        task = bar.add_task(f"sweep {plan_.id}", total=todo, rate="")
-        started, simulated = time.perf_counter(), [0.0]
-
-        def done(point, result) -> None:
-            simulated[0] += result.simulated_s
-            bar.update(task, advance=1, rate=f"{simulated[0] / (time.perf_counter() - started):.1f} sim s/s")
-
-        try:
-            outcome = run_sweep(plan_, folder, no_logs, backend, workers, address, done)
-        except KeyboardInterrupt:
-            bar.stop()
-            err_console.print(f"hilctl: sweep interrupted; the points finished are kept in {plain(folder.path)}: "
-                              "run the same command again to resume", markup=False, highlight=False, soft_wrap=True)
-            interrupt_state["seen"], interrupt_state["said"] = None, True
-            raise typer.Exit(130) from None
-    console.print(f"{outcome.ran} points run ({outcome.faulted} stopped by a fault), {outcome.simulated_s:.1f} "
-                  f"simulated s in {outcome.wall_s:.1f} s wall; "
-                  f"table: [bold]{shown(folder.path / 'results.csv')}[/bold]",
-                  highlight=False, soft_wrap=True)
-    console.print(summary_view(summarise(folder.path)))
+    finally:
+        if pool is not None:
+            stop_local_workers(pool)
 
 
 def _duration_text(seconds: float) -> str:

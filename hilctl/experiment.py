@@ -36,14 +36,13 @@ from hilctl.log_format import TIMING_TOPIC, TORQUE_LAG
 from hilctl.loop import LoopOutcome, LoopParts, compile_kernels, run_loop, signals_held
 from hilctl.model import Robot
 from hilctl.plants import PlantKind, plant_kind
-from hilctl.profile import LoadedProfile
+from hilctl.profile import YAML_DUMPER, LoadedProfile
 from hilctl.safety import Shaper, Supervisor
 from hilctl.sim_cycles import CompiledCycles
 from hilctl.stats import JointSummary, RunStats
 from hilctl.trajectory import BlendFromPose
 from hilctl.uncertainty import draw
 
-YAML_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 GIL_SWITCH_S = 1e-3  # measured on the 2-core VM, 400 Hz: 100 µs thrashes (compute p50 ×2.5), 1 ms is best
 
 

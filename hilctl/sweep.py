@@ -26,6 +26,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -132,10 +133,70 @@ class MemoryLog:
 _worker = {"stopping": False, "running": False}
 
 
-def _worker_init() -> None:
+def _worker_init(profile: str | None = None, sets: tuple[str, ...] = ()) -> None:
+    """profile, sets: the sweep's, for a worker started while the sweep is still planned
+    (`start_local_workers`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _worker_stop)
     threading.Thread(target=_exit_with_parent, args=(os.getppid(),), name="sweep-parent", daemon=True).start()
+    if profile is not None:
+        _load_kernels(profile, sets)
+
+
+def _load_kernels(profile: str, sets: tuple[str, ...]) -> None:
+    """An experiment of the sweep's profile built and dropped: its kernels loaded from the cache now, not
+    by the worker's first point. Only where they are cached (compiling is the first run's helper's work),
+    and silently: a profile that does not build is the planning's to tell."""
+    from hilctl.experiment import Experiment
+    from hilctl.jit import cache_is_cold
+    from hilctl.profile import load_profile
+
+    if cache_is_cold():
+        return
+    try:
+        lp = load_profile(profile, list(sets))
+        Experiment(lp, lp.profile.controllers[0], compiled_cycles=stretches_cached()).close()
+    except Exception:  # noqa: BLE001 - a head start only; the planning reports what is wrong
+        pass
+
+
+def start_local_workers(workers: int, profile: str, sets: list[str]) -> ProcessPoolExecutor:
+    """Local worker processes started now, for `run_sweep` to take: a worker's start (a fresh
+    interpreter, hilctl's imports, the kernels from the cache) takes about a second, which the sweep's
+    planning then overlaps. The caller shuts the pool down if the sweep does not run."""
+    pool = _local_pool(workers, (profile, tuple(sets)))
+    with _spawning():
+        for _ in range(workers):  # processes are spawned as work arrives: one each
+            pool.submit(int)
+    return pool
+
+
+@contextmanager
+def _spawning():
+    """Around the calls that spawn local workers: SIGINT blocked while they are made, and so from the start
+    in the processes they spawn (a signal mask is inherited), which a Ctrl-C to the process group would
+    otherwise interrupt in their interpreter's start, before their initializer could ignore it. Their
+    sweep's own process decides what a Ctrl-C does; here it takes effect once the calls are made."""
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def stop_local_workers(pool: ProcessPoolExecutor) -> None:
+    """A pool from `start_local_workers` whose sweep did not take it (the planning failed, nothing was
+    left to run): its workers ended now rather than after their head start. Nothing to do for a pool
+    that `run_sweep` took: it is shut down and its workers gone."""
+    for child in multiprocessing.active_children():
+        child.kill()
+    pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _local_pool(workers: int, initargs: tuple = ()) -> ProcessPoolExecutor:
+    """Worker processes on this machine (spawned: a fresh interpreter each, nothing inherited)."""
+    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_worker_init, initargs=initargs)
 
 
 def _exit_with_parent(parent: int) -> None:
@@ -215,9 +276,12 @@ def default_workers() -> int:
 
 def run_sweep(sweep: Sweep, folder: Folder, no_logs: bool = False, backend: str = "local",
               workers: int | None = None, address: str | None = None,
-              on_result: Callable[[Point, PointResult], None] | None = None) -> Outcome:
+              on_result: Callable[[Point, PointResult], None] | None = None,
+              pool: ProcessPoolExecutor | None = None) -> Outcome:
     """Run the points not yet finished; each finished point's row is written as it comes back, so an
-    interrupted sweep keeps them. Raises KeyboardInterrupt after stopping the workers."""
+    interrupted sweep keeps them. Raises KeyboardInterrupt after stopping the workers. pool: local
+    workers started ahead (`start_local_workers`), shut down once the points have run on them; whoever
+    started it still stops it (`stop_local_workers`) where no point ran."""
     if backend not in SWEEP_BACKENDS:  # an error, never the local backend in its place
         raise HilctlError(f"backend {backend!r}: unknown; expected one of {', '.join(SWEEP_BACKENDS)}")
     todo = [p for p in sweep.points if p.id not in folder.finished]
@@ -263,7 +327,7 @@ def run_sweep(sweep: Sweep, folder: Folder, no_logs: bool = False, backend: str 
                 if backend == "dask":
                     _run_dask(tasks, workers, address, record)
                 else:
-                    _run_local(tasks, workers or default_workers(), record)
+                    _run_local(tasks, pool or _local_pool(min(workers or default_workers(), len(tasks))), record)
         except KeyboardInterrupt:
             outcome.interrupted = True
             raise
@@ -275,11 +339,9 @@ def run_sweep(sweep: Sweep, folder: Folder, no_logs: bool = False, backend: str 
     return outcome
 
 
-def _run_local(tasks: list[Task], workers: int, record: Callable[[PointResult], None]) -> None:
-    """Worker processes on this machine (spawned: a fresh interpreter each, nothing inherited)."""
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_worker_init)
-    futures = [pool.submit(run_point, t) for t in tasks]
+def _run_local(tasks: list[Task], pool: ProcessPoolExecutor, record: Callable[[PointResult], None]) -> None:
+    with _spawning():
+        futures = [pool.submit(run_point, t) for t in tasks]
     try:
         for future in as_completed(futures):
             record(future.result())

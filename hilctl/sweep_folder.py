@@ -18,9 +18,7 @@ import yaml
 
 import hilctl
 from hilctl.errors import HilctlError, ProfileError
-from hilctl.profile import (
-    read_yaml_mapping,
-)
+from hilctl.profile import YAML_DUMPER, read_yaml_mapping
 from hilctl.report import METRICS, OBSERVER_METRICS
 from hilctl.sweep_plan import Point, Sweep
 
@@ -230,14 +228,15 @@ def _open_locked(sweep: Sweep, path: Path, no_logs: bool, header: list[str], loc
         manifest = _manifest(sweep, no_logs)
         # Whole or not at all: a sweep started beside this one reads the manifest before it asks for the lock.
         _write_atomic(path / MANIFEST, f"# hilctl sweep: {len(sweep.points)} points; results in {TABLE}\n"
-                      + yaml.safe_dump(manifest, sort_keys=False, allow_unicode=True))
+                      + yaml.dump(manifest, Dumper=YAML_DUMPER, sort_keys=False, allow_unicode=True))
         for p in sweep.points:
             target = path / POINTS / f"{p.id}.yaml"
             if not target.exists():
                 what = [p.controller, f"seed {p.seed}", *(f"{k}={cell(v)}" for k, v in p.params.items())]
                 head = f"# sweep {sweep.id} point {p.id}: {', '.join(what)}"
                 body = {**p.profile, "description": f"sweep {sweep.id} point {p.id}"}
-                target.write_text(head + "\n" + yaml.safe_dump(body, sort_keys=False, allow_unicode=True), "utf-8")
+                text = yaml.dump(body, Dumper=YAML_DUMPER, sort_keys=False, allow_unicode=True)
+                target.write_text(head + "\n" + text, "utf-8")
         known = {p.id: p for p in sweep.points}
         finished = {r[0]: r for r in read_rows(path / TABLE, header) if r[0] in known}
         if not no_logs:  # a point finished without a log is run again when logs are asked for

@@ -87,8 +87,9 @@ def _combinations(spec: SweepSpec) -> list[dict[str, Any]]:
 
 MAX_POINTS = 2000  # the default of --max-points: past it a sweep is refused before it is even planned
 # A point's wall time on one core, for the estimate printed at the start: measured on the 2-core
-# development machine (a 10 s, 1 kHz sim point in ≈ 2.3 s with its start-up).
-POINT_S, CYCLE_S = 0.3, 2e-4
+# development machine (a 2 s, 1 kHz sim point with the EKF-ESO in ≈ 50 ms, its cycles in compiled
+# stretches; the points of a first sweep that run before those are cached take ≈ 2.5 times as long).
+POINT_S, CYCLE_S = 0.01, 2.5e-5
 
 
 def count_points(spec: SweepSpec) -> int | None:

@@ -98,7 +98,7 @@ class SweepSummary:
                 and np.isfinite(_point_value(r, whole, self.joint, joints)) for r in rows):
             return f"{self.metric} is undefined in every group without a fault"
         ran = max(float(r["simulated_s"]) for r in rows)
-        transients = _transients(self.folder, [r["point"] for r in rows])
+        transients = _transients(self.folder, rows, self.params)
         transient = (f" of {min(transients):g} s" if len(set(transients)) == 1
                      else f" of {min(transients):g}–{max(transients):g} s" if transients else "")
         return (f"every run ended by {ran:g} s, before its transient_s{transient}: {self.metric}, measured after the "
@@ -140,17 +140,20 @@ def _describe_metric(metric: str) -> str:
     return {**METRICS, **OBSERVER_METRICS}[metric]
 
 
-def _transients(folder: Path, points: list[str]) -> list[float]:
-    """The transient_s of these points' profiles (points/ID.yaml), leaving out those that cannot be read."""
-    found = []
-    for point in points:
+def _transients(folder: Path, rows: list[dict[str, str]], params: list[str]) -> list[float]:
+    """The transient_s of these rows' points: the grid's own column where the sweep varies it, else the one
+    value their profiles share (they differ in the grid's keys alone), from the first points/ID.yaml that
+    can be read (none: an empty list)."""
+    if "transient_s" in params:
+        return [float(r["transient_s"]) for r in rows]
+    for row in rows:
         try:
-            value = read_yaml_mapping(folder / POINTS / f"{point}.yaml", "a point's profile").get("transient_s")
+            value = read_yaml_mapping(folder / POINTS / f"{row['point']}.yaml", "a point's profile").get("transient_s")
         except ProfileError:
             continue
         if isinstance(value, (int, float)) and not isinstance(value, bool):
-            found.append(float(value))
-    return found
+            return [float(value)]
+    return []
 
 
 def _joint_choice(joint: str, joints: list[str]) -> str:

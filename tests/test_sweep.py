@@ -347,6 +347,57 @@ def test_an_interrupted_sweep_keeps_its_finished_points_and_resumes(tmp_path):
     assert results.read_bytes() == (tmp_path / "straight" / "results.csv").read_bytes()
 
 
+def _workers_of(pid: int) -> list[int]:
+    """The sweep's local worker processes (multiprocessing's spawned children of `pid`)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError, IndexError, ValueError):
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            if ppid == pid and b"spawn_main" in (stat.parent / "cmdline").read_bytes():
+                found.append(int(stat.parent.name))
+    return found
+
+
+def test_ctrl_c_while_the_workers_start_is_told_once_and_leaves_none_behind(tmp_path):
+    """The local workers start while the sweep is planned, so a Ctrl-C then reaches them as they import:
+    only the sweep's own process says so, and none of them is left running."""
+    args = ["sweep", "-p", "sim", "--seeds", "4", "--duration", "0.4", "--no-logs", "-j", "2", "--out", "sweep"]
+    proc = start(*args, cwd=tmp_path, start_new_session=True)
+    with killed_on_failure(proc):
+        wait_until(lambda: proc.poll() is not None or _workers_of(proc.pid), 120, interval=0.01,
+                   what="a worker process")
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and err.count("interrupted") == 1, err
+    _assert_gone(proc, "workers of a sweep interrupted as they started")
+
+
+def test_a_sweep_whose_planning_fails_ends_the_workers_started_beside_it(tmp_path):
+    proc = start("sweep", "-p", "sim", "--grid", "no_such_key=1,2", "--no-logs", "-j", "2", cwd=tmp_path,
+                 start_new_session=True)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2 and "no_such_key" in err and "Traceback" not in err, err
+    _assert_gone(proc, "workers of a sweep that failed to plan")
+
+
+def _assert_gone(proc, what: str) -> None:
+    """Nothing left in the ended sweep's process group (its workers' too) within 60 s."""
+
+    def gone() -> bool:
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            return True
+        return False
+
+    try:
+        wait_until(gone, 60, interval=0.1)
+    except AssertionError:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail(f"{what} are still running after 60 s")
+
+
 def test_ctrl_c_while_a_row_is_written_records_it_once(tmp_path, monkeypatch):
     """SIGINT landing just after a finished point's row reached the table: the interrupted sweep's last
     look at its finished points must not write that row a second time."""
@@ -399,19 +450,7 @@ def test_a_killed_sweep_leaves_no_workers_behind_and_resumes(tmp_path):
         wait_until(lambda: proc.poll() is not None or rows_written(results) >= 2, 120, what="a row in the table")
     proc.kill()
     proc.wait(timeout=30)
-
-    def workers_gone() -> bool:  # the workers are in the sweep's process group until they end
-        try:
-            os.killpg(proc.pid, 0)
-        except ProcessLookupError:
-            return True
-        return False
-
-    try:
-        wait_until(workers_gone, 60, interval=0.1)
-    except AssertionError:
-        os.killpg(proc.pid, signal.SIGKILL)
-        pytest.fail("the workers of a killed sweep are still running after 60 s")
+    _assert_gone(proc, "the workers of a killed sweep")  # they are in its process group until they end
     kept = len(table(tmp_path / "sweep"))
     assert 1 <= kept < 12
     call = ok(hilctl(*args, cwd=tmp_path))
@@ -478,6 +517,13 @@ def test_runs_shorter_than_the_transient_say_why_no_point_is_best(tmp_path):
         assert "has a fault" not in out
     ranked = ok(hilctl("report", "short", "--metric", "mean_abs_e", cwd=tmp_path)).out
     assert "best point: e-e-nftsmc at controller.reaching.k=" in ranked, ranked
+
+
+def test_a_grid_over_transient_s_names_the_range_of_transients_no_run_reached(tmp_path):
+    ok(hilctl("sweep", "-p", "sim", "--grid", "transient_s=0.1,0.2", "--duration", "0.05", "--no-logs", "-j", "1",
+              "--out", "short", cwd=tmp_path))
+    out = " ".join(ok(hilctl("report", "short", cwd=tmp_path)).out.split())
+    assert "every run ended by 0.05 s, before its transient_s of 0.1–0.2 s" in out, out
 
 
 # --- bad input --------------------------------------------------------------------------------------
