@@ -349,8 +349,7 @@ def ekf_predict(x, P, acc, j_q, j_v, Q, dt, Ft, FP, Pm):
     for i in range(2 * n, m):
         for j in range(m):
             FP[i, j] = P[i, j]
-    # P⁻'s a-rows are the mirror of its a-columns (FP's own), and its a-block is P's.
-    for i in range(2 * n):
+    for i in range(m):
         for j in range(2 * n):
             Pm[i, j] = Q[i, j]
         for k in range(2 * n):
@@ -362,11 +361,6 @@ def ekf_predict(x, P, acc, j_q, j_v, Q, dt, Ft, FP, Pm):
             Pm[i, j] += FP[i, k] * Ft[k, j]
         for j in range(2 * n, m):
             Pm[i, j] = FP[i, j] + Q[i, j]
-    for i in range(2 * n, m):
-        for j in range(2 * n):
-            Pm[i, j] = Pm[j, i]
-        for j in range(2 * n, m):
-            Pm[i, j] = P[i, j] + Q[i, j]
 
 
 @kernel
