@@ -294,7 +294,7 @@ def aba(links, base_acc, q, v, tau, qdd):
     Xs = np.empty((n, 6, 6))
     ws = aba_workspace(n)
     forward_kinematics(links, q, Xs)
-    aba_at(links, base_acc, Xs, v, tau, qdd, ws)
+    aba_at(links, base_acc, Xs, v, tau, qdd, ws, True)
 
 
 # A link's row of the ABA's workspace: its velocity, bias acceleration c = v × S·q̇, articulated inertia,
@@ -310,85 +310,76 @@ def aba_workspace(n):
 
 
 @kernel
-def aba_at(links, base_acc, Xs, v, tau, qdd, ws):
-    """The ABA on transforms already computed (`forward_kinematics`): its passes that depend on (q, q̇)
-    alone (`aba_articulate`), then those that depend on τ (`aba_torque`)."""
-    aba_articulate(links, Xs, v, ws)
-    aba_torque(links, base_acc, Xs, tau, qdd, ws)
+def aba_at(links, base_acc, Xs, v, tau, qdd, ws, articulate):
+    """The ABA on transforms already computed (`forward_kinematics`), in two parts: the velocities,
+    bias terms and articulated inertias, which depend on (q, q̇) alone, then the bias forces under τ and
+    q̈. articulate=False skips the first and takes ws as a call at the same (q, q̇) left it: a second
+    torque at the same instant costs the second part only, with the same result to the bit.
 
-
-@kernel
-def aba_articulate(links, Xs, v, ws):
-    """The ABA's velocities, bias terms and articulated inertias, into ws: what a second torque at the same
-    (q, q̇) does not change. X = [[E, −E·p̂], [0, E]]: its lower-left block is zero, which the products below
-    skip (X·x: rows 0–2 need all six columns, rows 3–5 only columns 3–5)."""
+    X = [[E, −E·p̂], [0, E]]: its lower-left block is zero, which the products below skip (X·x: rows 0–2
+    need all six columns, rows 3–5 only columns 3–5)."""
     n = links.shape[0]
-    Ia = ws[n, 0:36]
-    h = ws[n, 42:48]
-    tmp = ws[n, 48:54]
-    T = ws[n + 1, 0:36]
-    for i in range(n):
-        X, row, w = Xs[i], links[i], ws[i]
-        for r in range(6):
-            s = 0.0
-            if i > 0:
-                prev = ws[i - 1]
-                for c in range(0 if r < 3 else 3, 6):
-                    s += X[r, c] * prev[W_VEL + c]
-            w[W_VEL + r] = s
-        for r in range(3):
-            w[W_VEL + 3 + r] += row[AXIS + r] * v[i]
-            tmp[r] = 0.0
-            tmp[3 + r] = row[AXIS + r] * v[i]
-        crm(w[W_VEL:W_VEL + 6], tmp, w[W_BIAS:W_BIAS + 6])
-        for r in range(6):
-            s = 0.0
-            for c in range(6):
-                inertia = row[INERTIA + 6 * r + c]
-                w[W_IA + 6 * r + c] = inertia
-                s += inertia * w[W_VEL + c]
-            h[r] = s
-        crf(w[W_VEL:W_VEL + 6], h, w[W_PA0:W_PA0 + 6])
-    for i in range(n - 1, -1, -1):
-        row, w = links[i], ws[i]
-        ux, uy, uz = row[AXIS], row[AXIS + 1], row[AXIS + 2]
-        for r in range(6):
-            w[W_U + r] = w[W_IA + 6 * r + 3] * ux + w[W_IA + 6 * r + 4] * uy + w[W_IA + 6 * r + 5] * uz
-        d = ux * w[W_U + 3] + uy * w[W_U + 4] + uz * w[W_U + 5] + row[ARMATURE]
-        w[W_D] = d
-        if i > 0:
-            inv = 1.0 / d
-            w[W_INV] = inv
+    if articulate:
+        Ia = ws[n, 0:36]
+        h = ws[n, 42:48]
+        tmp = ws[n, 48:54]
+        T = ws[n + 1, 0:36]
+        for i in range(n):
+            X, row, w = Xs[i], links[i], ws[i]
             for r in range(6):
-                for c in range(6):
-                    Ia[6 * r + c] = w[W_IA + 6 * r + c] - w[W_U + r] * w[W_U + c] * inv
+                s = 0.0
+                if i > 0:
+                    prev = ws[i - 1]
+                    for c in range(0 if r < 3 else 3, 6):
+                        s += X[r, c] * prev[W_VEL + c]
+                w[W_VEL + r] = s
+            for r in range(3):
+                w[W_VEL + 3 + r] += row[AXIS + r] * v[i]
+                tmp[r] = 0.0
+                tmp[3 + r] = row[AXIS + r] * v[i]
+            crm(w[W_VEL:W_VEL + 6], tmp, w[W_BIAS:W_BIAS + 6])
             for r in range(6):
                 s = 0.0
                 for c in range(6):
-                    s += Ia[6 * r + c] * w[W_BIAS + c]
-                w[W_IAC + r] = s
-            X, up = Xs[i], ws[i - 1]
-            # T = Ia·X (X[k, c] = 0 for k ≥ 3, c < 3), then the upper triangle of Xᵀ·T, mirrored.
+                    inertia = row[INERTIA + 6 * r + c]
+                    w[W_IA + 6 * r + c] = inertia
+                    s += inertia * w[W_VEL + c]
+                h[r] = s
+            crf(w[W_VEL:W_VEL + 6], h, w[W_PA0:W_PA0 + 6])
+        for i in range(n - 1, -1, -1):
+            row, w = links[i], ws[i]
+            ux, uy, uz = row[AXIS], row[AXIS + 1], row[AXIS + 2]
             for r in range(6):
-                for c in range(6):
+                w[W_U + r] = w[W_IA + 6 * r + 3] * ux + w[W_IA + 6 * r + 4] * uy + w[W_IA + 6 * r + 5] * uz
+            d = ux * w[W_U + 3] + uy * w[W_U + 4] + uz * w[W_U + 5] + row[ARMATURE]
+            w[W_D] = d
+            if i > 0:
+                inv = 1.0 / d
+                w[W_INV] = inv
+                for r in range(6):
+                    for c in range(6):
+                        Ia[6 * r + c] = w[W_IA + 6 * r + c] - w[W_U + r] * w[W_U + c] * inv
+                for r in range(6):
                     s = 0.0
-                    for k in range(3 if c < 3 else 6):
-                        s += Ia[6 * r + k] * X[k, c]
-                    T[6 * r + c] = s
-            for r in range(6):
-                for c in range(r, 6):
-                    s = 0.0
-                    for k in range(3 if r < 3 else 6):
-                        s += X[k, r] * T[6 * k + c]
-                    up[W_IA + 6 * r + c] += s
-                    if c != r:
-                        up[W_IA + 6 * c + r] += s
-
-
-@kernel
-def aba_torque(links, base_acc, Xs, tau, qdd, ws):
-    """The rest of the ABA, on `aba_articulate`'s ws: the bias forces under τ, then q̈."""
-    n = links.shape[0]
+                    for c in range(6):
+                        s += Ia[6 * r + c] * w[W_BIAS + c]
+                    w[W_IAC + r] = s
+                X, up = Xs[i], ws[i - 1]
+                # T = Ia·X (X[k, c] = 0 for k ≥ 3, c < 3), then the upper triangle of Xᵀ·T, mirrored.
+                for r in range(6):
+                    for c in range(6):
+                        s = 0.0
+                        for k in range(3 if c < 3 else 6):
+                            s += Ia[6 * r + k] * X[k, c]
+                        T[6 * r + c] = s
+                for r in range(6):
+                    for c in range(r, 6):
+                        s = 0.0
+                        for k in range(3 if r < 3 else 6):
+                            s += X[k, r] * T[6 * k + c]
+                        up[W_IA + 6 * r + c] += s
+                        if c != r:
+                            up[W_IA + 6 * c + r] += s
     pa = ws[n, 36:42]
     h = ws[n, 42:48]
     tmp = ws[n, 48:54]

@@ -73,20 +73,23 @@ def test_aba_derivatives_equal_pinocchios(model):
 
 
 @pytest.mark.parametrize("model", ARMS)
-def test_the_abas_torque_passes_on_one_articulation_give_each_torque_the_whole_abas_result(model):
-    """aba_articulate once at (q, q̇), then aba_torque under two torques: each q̈ bit for bit what the
-    whole ABA gives for that torque (the simulated arm evaluates a period's first instant so twice)."""
+def test_the_abas_torque_part_on_one_articulation_gives_each_torque_the_whole_abas_result(model):
+    """aba_at at (q, q̇) under one torque, then articulate=False under two more on the same workspace: each
+    q̈ bit for bit what the whole ABA gives for that torque (the simulated arm evaluates a period's first
+    instant so twice)."""
     chain = rb.SerialChain.of(model)
     n = model.nv
     for q, v, _, tau in states(model, seed=2):
         Xs, ws = np.zeros((n, 6, 6)), rb.aba_workspace(n)
         rb.forward_kinematics(chain.links, q, Xs)
-        rb.aba_articulate(chain.links, Xs, v, ws)
-        for torque in (tau, -0.5 * tau):
-            split, whole = np.zeros(n), np.zeros(n)
-            rb.aba_torque(chain.links, chain.base_acc, Xs, torque, split, ws)
+        first = np.zeros(n)
+        rb.aba_at(chain.links, chain.base_acc, Xs, v, tau, first, ws, True)
+        for torque in (-0.5 * tau, tau):
+            again, whole = np.zeros(n), np.zeros(n)
+            rb.aba_at(chain.links, chain.base_acc, Xs, v, torque, again, ws, False)
             rb.aba(chain.links, chain.base_acc, q, v, torque, whole)
-            assert np.array_equal(split, whole)
+            assert np.array_equal(again, whole)
+        assert np.array_equal(first, again)
 
 
 def test_same_kinematics_tells_a_mass_change_from_a_placement_change():

@@ -113,7 +113,7 @@ def test_the_disturbance_torque_from_rnea_equals_the_mass_matrix_product(tmp_pat
 
 def test_the_ground_truths_evaluation_kept_for_the_next_period_changes_no_value(tmp_path):
     """The truth leaves its evaluation of the instant in the arm's memo, and the next period's first stage
-    takes it up (hilctl.plants.sim.stage0). An arm whose truth is read every period must step exactly
+    takes it up (hilctl.plants.sim.stage_inputs). An arm whose truth is read every period must step exactly
     like one whose truth is never read, and each truth must be what a fresh evaluation gives; a state
     changed at the same instant must not take up the evaluation of the state before."""
     from hilctl.plants import sim

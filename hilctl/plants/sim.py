@@ -55,9 +55,10 @@ class SimPlant:
         self.noise_std, self.quantization = noise_std, quantization
         self.rng = rng
         # One work array for the compiled steps (fewer arguments to pass): rows q, q̇ (the state x),
-        # the τ held, the four RK4 stage accelerations, and the q, q̇, τ_total a stage is evaluated at.
-        self._work = np.zeros((10, n))
-        self.x, self.tau, self._stages, self._inputs = np.split(self._work, [2, 3, 7])
+        # the τ held, the four RK4 stage accelerations, the q, q̇, τ_total a stage is evaluated at, and
+        # the disturbance and friction in that τ_total.
+        self._work = np.zeros((12, n))
+        self.x, self.tau, self._stages, self._inputs, _ = np.split(self._work, [2, 3, 7, 10])
         self.tau = self.tau[0]
         self.q, self.v = self.x
         self.q[:], self.v[:] = q0, v0
@@ -182,8 +183,9 @@ def rk4_stage(stage, previous, t, work, terms, constants):
     """Into work's input rows, the (q, q̇, τ_total) at which RK4 stage `stage` (0–3) evaluates the arm's
     acceleration; `previous` is stage − 1's, kept in its stage row. τ_total = τ + d(t_s) − friction(q̇_s).
 
-    work rows: q, q̇, τ, k1…k4, inputs q, q̇, τ_total; terms rows: viscous, Coulomb, then the
-    disturbance's A, ω, B, C, φ; constants: h, Coulomb smoothing velocity, the disturbance's λ and scale.
+    work rows: q, q̇, τ, k1…k4, inputs q, q̇, τ_total, then the d and friction in that τ_total; terms rows:
+    viscous, Coulomb, then the disturbance's A, ω, B, C, φ; constants: h, Coulomb smoothing velocity, the
+    disturbance's λ and scale.
     """
     h, coulomb_velocity, decay, scale = constants
     if stage > 0:
@@ -200,53 +202,43 @@ def rk4_stage(stage, previous, t, work, terms, constants):
         else:  # the stage's position moves with the previous stage's velocity
             v_prev = v + 0.5 * h * work[stage + 1, j]
             qs, vs = q + c * v_prev, v + c * work[stage + 2, j]
-        d, f = _forces(j, ts, vs, terms, constants)
-        work[7, j], work[8, j], work[9, j] = qs, vs, work[2, j] + d - f
-
-
-@kernel
-def _forces(j, ts, vs, terms, constants):
-    """Joint j's disturbance d(ts) and friction at velocity vs."""
-    coulomb_velocity, decay, scale = constants[1], constants[2], constants[3]
-    d = scale * (terms[2, j] * np.sin(terms[3, j] * ts + terms[6, j]) + terms[4, j] * np.exp(-decay * ts)
-                 + terms[5, j])
-    f = terms[0, j] * vs + terms[1, j] * np.tanh(vs / coulomb_velocity)
-    return d, f
+        d = scale * (terms[2, j] * np.sin(terms[3, j] * ts + terms[6, j]) + terms[4, j] * np.exp(-decay * ts)
+                     + terms[5, j])
+        f = terms[0, j] * vs + terms[1, j] * np.tanh(vs / coulomb_velocity)
+        work[7, j], work[8, j], work[9, j], work[10, j], work[11, j] = qs, vs, work[2, j] + d - f, d, f
 
 
 def stage_memo(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """What `stage0` keeps of its last evaluation (transforms, the ABA's articulated inertias, and t, q,
-    q̇, d, friction), to evaluate the same instant under another τ for little more than the ABA's torque
-    passes. Keyed by (t, q, q̇) bit for bit, so never stale; empty (NaN key) to begin with."""
-    return np.empty((n, 6, 6)), np.empty((n + 2, rigidbody.W_ROW)), np.full(1 + 4 * n, np.nan)
+    """What the last evaluation of a period's first instant leaves (`stage_inputs`): its transforms, the
+    ABA's articulated inertias (`rigidbody.aba_at`'s workspace) and the t, q, q̇, d and friction it was
+    at. Keyed by (t, q, q̇) bit for bit, so never stale; empty (NaN key) to begin with."""
+    return np.empty((n, 6, 6)), rigidbody.aba_workspace(n), np.full(1 + 4 * n, np.nan)
 
 
 @kernel
-def stage0(links, base_acc, t, work, terms, constants, acc, memo):
-    """RK4's stage 0 into work's input rows and acc: the arm's acceleration at (t, q, q̇) under the τ held.
-    The ground truth takes it at a period's end, and the next period's first stage at the same instant
-    under the next τ: the second finds the first's transforms, articulated inertias and forces in `memo`
-    and runs only the ABA's torque passes, on the same values, so with the same result to the bit."""
-    Xs, ws, key = memo
+def stage_inputs(stage, previous, t, work, terms, constants, key):
+    """`rk4_stage`, and for stage 0 the memo's key (`stage_memo`) kept or used: the ground truth evaluates
+    stage 0 at a period's end, and the next period's stage 0 is the same instant under the next τ. Returns
+    whether the stage's transforms and articulated inertias are to be computed; False where the memo
+    already holds them (the inputs then made from its d and friction, the same values to the bit)."""
     n = work.shape[1]
-    same = key[0] == t
-    for j in range(n):
-        if key[1 + j] != work[0, j] or key[1 + n + j] != work[1, j]:
-            same = False
-    if same:
+    if stage == 0 and key[0] == t:
+        same = True
         for j in range(n):
-            d, f = key[1 + 2 * n + j], key[1 + 3 * n + j]
-            work[7, j], work[8, j], work[9, j] = work[0, j], work[1, j], work[2, j] + d - f
-    else:
+            if key[1 + j] != work[0, j] or key[1 + n + j] != work[1, j]:
+                same = False
+        if same:
+            for j in range(n):
+                d, f = key[1 + 2 * n + j], key[1 + 3 * n + j]
+                work[7, j], work[8, j], work[9, j] = work[0, j], work[1, j], work[2, j] + d - f
+            return False
+    rk4_stage(stage, previous, t, work, terms, constants)
+    if stage == 0:
         key[0] = t
         for j in range(n):
-            q, v = work[0, j], work[1, j]
-            d, f = _forces(j, t, v, terms, constants)
-            key[1 + j], key[1 + n + j], key[1 + 2 * n + j], key[1 + 3 * n + j] = q, v, d, f
-            work[7, j], work[8, j], work[9, j] = q, v, work[2, j] + d - f
-        rigidbody.forward_kinematics(links, work[7], Xs)
-        rigidbody.aba_articulate(links, Xs, work[8], ws)
-    rigidbody.aba_torque(links, base_acc, Xs, work[9], acc, ws)
+            key[1 + j], key[1 + n + j] = work[0, j], work[1, j]
+            key[1 + 2 * n + j], key[1 + 3 * n + j] = work[10, j], work[11, j]
+    return True
 
 
 @kernel
@@ -276,12 +268,14 @@ def rk4_periods(links, base_acc, tau, steps, t, work, terms, constants, noise, y
     acc = np.empty(n)
     Xs = np.empty((n, 6, 6))
     ws = rigidbody.aba_workspace(n)
+    memo_Xs, memo_ws, key = memo
     for _ in range(steps):
-        stage0(links, base_acc, t, work, terms, constants, acc, memo)
-        for stage in range(1, 4):
-            rk4_stage(stage, acc, t, work, terms, constants)
-            rigidbody.forward_kinematics(links, work[7], Xs)
-            rigidbody.aba_at(links, base_acc, Xs, work[8], work[9], acc, ws)
+        for stage in range(4):
+            X, W = (memo_Xs, memo_ws) if stage == 0 else (Xs, ws)
+            fresh = stage_inputs(stage, acc, t, work, terms, constants, key)
+            if fresh:
+                rigidbody.forward_kinematics(links, work[7], X)
+            rigidbody.aba_at(links, base_acc, X, work[8], work[9], acc, W, fresh)
         rk4_finish(acc, work, constants)
         t += h
     for j in range(y.size):
@@ -292,13 +286,18 @@ def rk4_periods(links, base_acc, tau, steps, t, work, terms, constants, noise, y
 @kernel
 def sim_truth(links, base_acc, nominal_links, nominal_base_acc, t, work, terms, constants, truth, memo):
     """Rows (q, q̇, d): d = RNEA0(q, q̇, q̈) − τ with q̈ the true arm's acceleration now, under the τ held
-    (`stage0`, which leaves its evaluation in `memo` for the next period's first stage)."""
+    (`stage_inputs`: its evaluation left in `memo` for the next period's first stage)."""
     n = work.shape[1]
     acc = np.empty(n)
-    stage0(links, base_acc, t, work, terms, constants, acc, memo)
+    Xs, ws, key = memo
+    for stage in range(1):  # stage 0, as a run-time integer: a literal 0 would compile stage_inputs once more
+        fresh = stage_inputs(stage, acc, t, work, terms, constants, key)
+    if fresh:
+        rigidbody.forward_kinematics(links, work[7], Xs)
+    rigidbody.aba_at(links, base_acc, Xs, work[8], work[9], acc, ws, fresh)
     for j in range(n):
         truth[0, j], truth[1, j] = work[0, j], work[1, j]
-    Xs = memo[0]  # the true arm's transforms at q: the nominal model's too, where the two differ in mass alone
+    # The true arm's transforms at q: the nominal model's too, where the two differ in mass alone.
     if not rigidbody.same_kinematics(links, nominal_links):
         Xs = np.empty((n, 6, 6))
         rigidbody.forward_kinematics(nominal_links, work[0], Xs)
