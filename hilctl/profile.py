@@ -23,12 +23,13 @@ from hilctl.safeio import check_name, read_regular
 # these is a mistake or an attack (a 42 MB file, an alias bomb, nesting that overflows the parser's stack).
 MAX_PROFILE_BYTES = 1_000_000
 MAX_DEPTH = 32  # nested mappings and lists
-# What hilctl writes YAML with: libyaml's emitter where PyYAML has it (the same text as the pure-Python
-# one, a few times faster: a sweep writes a profile a point).
-YAML_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 MAX_NODES = 100_000  # YAML nodes once every alias is expanded
 MAX_TEXT = 10_000  # characters in any one string value (a description), after expanding aliases
 MAX_JOINTS = 15  # the cycle message's layout (hilctl.cycle_codec)
+
+# What hilctl writes YAML with: libyaml's emitter where PyYAML has it (the same text as the pure-Python
+# one, a few times faster: a sweep writes a profile a point).
+YAML_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 
 # Every float is finite (the config below) and bounded: a value past its bound (omega0 = 1e200, a
 # disturbance of 1e308 N·m) overflows the maths before supervision can stop anything, or is a typo.

@@ -163,7 +163,7 @@ def _load_kernels(profile: str, sets: tuple[str, ...]) -> None:
 def start_local_workers(workers: int, profile: str, sets: list[str]) -> ProcessPoolExecutor:
     """Local worker processes started now, for `run_sweep` to take: a worker's start (a fresh
     interpreter, hilctl's imports, the kernels from the cache) takes about a second, which the sweep's
-    planning then overlaps. The caller shuts the pool down if the sweep does not run."""
+    planning then overlaps. The caller stops them (`stop_local_workers`) if the sweep does not run."""
     pool = _local_pool(workers, (profile, tuple(sets)))
     with _spawning():
         for _ in range(workers):  # processes are spawned as work arrives: one each
@@ -340,9 +340,10 @@ def run_sweep(sweep: Sweep, folder: Folder, no_logs: bool = False, backend: str 
 
 
 def _run_local(tasks: list[Task], pool: ProcessPoolExecutor, record: Callable[[PointResult], None]) -> None:
-    with _spawning():
-        futures = [pool.submit(run_point, t) for t in tasks]
+    futures = []
     try:
+        with _spawning():  # a Ctrl-C held meanwhile surfaces as it ends: handled below like any other
+            futures = [pool.submit(run_point, t) for t in tasks]
         for future in as_completed(futures):
             record(future.result())
     except KeyboardInterrupt:
