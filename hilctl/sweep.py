@@ -173,15 +173,18 @@ def start_local_workers(workers: int, profile: str, sets: list[str]) -> ProcessP
 
 @contextmanager
 def _spawning():
-    """Around the calls that spawn local workers: SIGINT blocked while they are made, and so from the start
-    in the processes they spawn (a signal mask is inherited), which a Ctrl-C to the process group would
-    otherwise interrupt in their interpreter's start, before their initializer could ignore it. Their
-    sweep's own process decides what a Ctrl-C does; here it takes effect once the calls are made."""
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    """Around the calls that spawn local workers. SIGINT is blocked while they are made, and so from the
+    start in the processes they spawn (a signal mask is inherited), which a Ctrl-C to the process group
+    would otherwise interrupt in their interpreter's start, before their initializer could ignore it.
+    And the signals are held (`signals_held`): one that another thread takes meanwhile must not interrupt
+    a spawn between the new process and the data it waits for on its pipe (it would die with a traceback).
+    The sweep's own process decides what a Ctrl-C does, once the calls are made."""
+    with signals_held():
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            yield
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 def stop_local_workers(pool: ProcessPoolExecutor) -> None:
