@@ -368,31 +368,12 @@ def ekf_correct(x, P, y, r, FP, Pm, Kt, L):
     """The EKF-ESO's correction in place, from the prior x and Pm = P⁻: x and P the posterior. With
     H = [I 0 0] and R = r·I, P⁻Hᵀ is P⁻'s first n columns and every product with K is 3n×n×3n, not (3n)³."""
     n, m = y.size, x.size
-    # K = P⁻Hᵀ S⁻¹ with S = P⁻[:n, :n] + r·I = L·Lᵀ (Cholesky): solve S·K[c, :]ᵀ = P⁻[:n, c] for each c.
+    # K = P⁻Hᵀ S⁻¹ with S = P⁻[:n, :n] + r·I = L·Lᵀ (Cholesky): Kᵀ = S⁻¹·P⁻[:n, :].
+    derivatives.cholesky(Pm, r, L)
     for i in range(n):
-        for j in range(i + 1):
-            s = Pm[i, j] + (r if i == j else 0.0)
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            L[i, j] = np.sqrt(s) if i == j else s / L[j, j]
-    # All m columns at once, a row of Kt at a time: updates along contiguous rows, rather than m
-    # substitutions one after another.
-    for i in range(n):  # forward: L·Z = P⁻[:n, :]
         for c in range(m):
             Kt[i, c] = Pm[i, c]
-        for k in range(i):
-            f = L[i, k]
-            for c in range(m):
-                Kt[i, c] -= f * Kt[k, c]
-        for c in range(m):
-            Kt[i, c] /= L[i, i]
-    for i in range(n - 1, -1, -1):  # back: Lᵀ·Kᵀ = Z
-        for k in range(i + 1, n):
-            f = L[k, i]
-            for c in range(m):
-                Kt[i, c] -= f * Kt[k, c]
-        for c in range(m):
-            Kt[i, c] /= L[i, i]
+    derivatives.cholesky_solve(L, Kt)
     innovation = y - x[:n]
     for k in range(n):
         for j in range(m):

@@ -327,26 +327,41 @@ def _inverse_spd(M, out):
     """out = M⁻¹ for a symmetric positive-definite M, by Cholesky."""
     n = M.shape[0]
     L = np.zeros((n, n))
-    for i in range(n):
-        for j in range(i + 1):
-            s = M[i, j]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            L[i, j] = np.sqrt(s) if i == j else s / L[j, j]
-    # All n columns at once, a row at a time (updates along contiguous rows): L·Z = I, then Lᵀ·out = Z in place.
+    cholesky(M, 0.0, L)
     for i in range(n):
         for c in range(n):
             out[i, c] = 1.0 if i == c else 0.0
+    cholesky_solve(L, out)
+
+
+@kernel
+def cholesky(A, shift, L):
+    """L (n×n, lower) with L·Lᵀ = A[:n, :n] + shift·I, n = L's size (A may be larger)."""
+    n = L.shape[0]
+    for i in range(n):
+        for j in range(i + 1):
+            s = A[i, j] + shift if i == j else A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = np.sqrt(s) if i == j else s / L[j, j]
+
+
+@kernel
+def cholesky_solve(L, X):
+    """X ← (L·Lᵀ)⁻¹·X in place, every column at once: a row at a time, as updates along contiguous rows,
+    rather than one forward and one back substitution per column (each a chain of divisions)."""
+    n, m = L.shape[0], X.shape[1]
+    for i in range(n):  # forward: L·Z = X
         for k in range(i):
             f = L[i, k]
-            for c in range(n):
-                out[i, c] -= f * out[k, c]
-        for c in range(n):
-            out[i, c] /= L[i, i]
-    for i in range(n - 1, -1, -1):
+            for c in range(m):
+                X[i, c] -= f * X[k, c]
+        for c in range(m):
+            X[i, c] /= L[i, i]
+    for i in range(n - 1, -1, -1):  # back: Lᵀ·X = Z
         for k in range(i + 1, n):
             f = L[k, i]
-            for c in range(n):
-                out[i, c] -= f * out[k, c]
-        for c in range(n):
-            out[i, c] /= L[i, i]
+            for c in range(m):
+                X[i, c] -= f * X[k, c]
+        for c in range(m):
+            X[i, c] /= L[i, i]
